@@ -1,0 +1,178 @@
+"""Configuration of every stage, as pydantic models.
+
+One model per stage, in the order of ``docs/METHOD.md``; :class:`PipelineConfig`
+strings them together. Unknown keys are refused everywhere (``extra="forbid"``),
+so a typo in a config file is an error rather than a silently ignored setting.
+Defaults are the paper's values where the paper gives one, else the released code's,
+else ours (each field says which). All lengths are in metres, angles in degrees.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class InputConfig(_Strict):
+    """How scans become point sets for the 3D stages."""
+
+    sample_spacing: float = Field(
+        0.02, gt=0, description="Mean spacing (m) of the points sampled on a mesh's surface, "
+        "and the voxel size a denser point cloud is thinned to (ours).")
+    max_points: int = Field(
+        2_000_000, gt=100, description="Refuse scans whose working point set would exceed this.")
+
+
+class ViewsConfig(_Strict):
+    """Viewpoints generated when no poses are given (see ``pipeline/views.py``)."""
+
+    width: int = Field(320, ge=16, description="Image width (px) of generated views.")
+    height: int = Field(240, ge=16, description="Image height (px) of generated views.")
+    fov_deg: float = Field(75.0, gt=10, lt=170, description="Horizontal field of view of generated views.")
+    grid_spacing: float = Field(1.2, gt=0, description="Spacing (m) of the grid of camera positions.")
+    camera_height: float = Field(1.5, description="Camera height (m) above the scene's floor (lowest z).")
+    yaw_steps: int = Field(8, ge=1, description="Viewing directions per position, evenly in yaw.")
+    pitch_deg: list[float] = Field([-35.0], description="Pitch angles (down is negative) per direction.")
+    min_clearance: float = Field(0.25, ge=0, description="Camera positions closer than this to the scan are dropped.")
+    max_views: int = Field(240, ge=1, description="At most this many views (evenly thinned).")
+    render_scale: float = Field(
+        0.5, gt=0, le=1, description="Given poses are rendered at this fraction of their resolution "
+        "(intrinsics scaled accordingly); 0.5 turns 640x480 into 320x240 (ours).")
+
+
+class DetectionConfig(_Strict):
+    """Step 1: depth-map comparison, GHT threshold, back-projection (``pipeline/detection.py``)."""
+
+    ght_nu: float = Field(0.0, ge=0, description="GHT nu (Barron 2020). nu=tau=kappa=0, omega=0.5 is Otsu.")
+    ght_tau: float = Field(0.0, ge=0, description="GHT tau.")
+    ght_kappa: float = Field(0.0, ge=0, description="GHT kappa.")
+    ght_omega: float = Field(0.5, gt=0, lt=1, description="GHT omega.")
+    histogram_bins: int = Field(256, ge=8, description="Bins of the pooled depth-difference histogram.")
+    min_difference: float = Field(
+        0.05, ge=0, description="Hard floor (m) under the GHT threshold (released code: 0.10 m; ours 0.05 "
+        "so that 5-10 cm moves are seen).")
+    max_difference: float = Field(
+        3.0, gt=0, description="Differences above this (m) are clipped into the last histogram bin.")
+    surface_tolerance: float = Field(
+        0.04, ge=0, description="A back-projected changed point closer than this (m) to the other scan's "
+        "surface is dropped: it is explained without change (misalignment, grazing angles). Ours.")
+    splat_radius_factor: float = Field(
+        0.75, gt=0, description="Point-cloud splat radius = factor x point spacing (m).")
+    dedup_voxel: float = Field(0.01, gt=0, description="Voxel (m) on which detections of all views are merged.")
+    assign_radius: float | None = Field(
+        None, description="A scan point within this (m) of a detection is initially changed; "
+        "None = 1.5 x sample_spacing.")
+
+
+class SupervoxelConfig(_Strict):
+    """VCCS supervoxels (Papon et al. 2013), ``pipeline/supervoxels.py``."""
+
+    voxel_resolution: float | Literal["auto"] = Field(
+        "auto", description="Voxel size (m). Released code: 0.008, which leaves supervoxels without "
+        "neighbours on 1-2 cm data; 'auto' = max(0.008, 1.0 x sample_spacing) (ours).")
+    seed_resolution: float = Field(0.1, gt=0, description="Seed grid spacing (m). Released code: 0.1.")
+    color_importance: float = Field(0.2, ge=0, description="Released code: 0.2.")
+    spatial_importance: float = Field(0.4, ge=0, description="Released code: 0.4.")
+    normal_importance: float = Field(1.0, ge=0, description="Released code: 1.0.")
+    refinement_iterations: int = Field(3, ge=1, description="Expansion / recentring rounds.")
+
+
+class DescriptorConfig(_Strict):
+    """Per-point descriptors for matching (``pipeline/features/``)."""
+
+    name: Literal["fpfh", "dgcnn"] = Field("fpfh", description="FPFH (Open3D) or the learned DGCNN.")
+    voxel_size: float = Field(0.04, gt=0, description="Points are thinned to this voxel (m) before description.")
+    fpfh_radius: float = Field(0.2, gt=0, description="FPFH feature radius (m).")
+    normal_radius: float = Field(0.08, gt=0, description="Normal estimation radius (m).")
+    dgcnn_weights: str | None = Field(
+        None, description="Path of the DGCNN state_dict; None = environment variable OCM_DGCNN_WEIGHTS.")
+
+
+class RegistrationConfig(_Strict):
+    """Step 2: matching, static filter, iterative RANSAC (``pipeline/registration.py``)."""
+
+    match_region: Literal["scene", "detections"] = Field(
+        "detections", description="Match over the whole scene (paper) or only near initial detections (ours).")
+    region_radius: float = Field(0.5, gt=0, description="With match_region='detections': radius (m) around them.")
+    mutual: bool = Field(True, description="Keep only mutual nearest neighbours in descriptor space.")
+    static_distance: float = Field(
+        0.2, ge=0, description="Matches shorter than this (m) are static background (released code: 0.2).")
+    inlier_distance: float = Field(
+        0.08, gt=0, description="RANSAC inlier distance (m). Released code: 0.5, which lets one model absorb all.")
+    ransac_iterations: int = Field(2000, ge=1, description="Hypotheses per RANSAC round.")
+    min_inliers: int = Field(8, ge=3, description="A round whose best model has fewer inliers ends the loop.")
+    max_rounds: int = Field(50, ge=1, description="At most this many RANSAC rounds.")
+    top_k: int = Field(5, ge=1, description="Keep the k transforms with most inliers (paper: 5).")
+    seed: int = Field(0, description="Random seed (results are deterministic for a seed).")
+
+
+class OptimizationConfig(_Strict):
+    """Step 3: supervoxel labelling (``pipeline/optimization.py``)."""
+
+    method: Literal["graphcut", "cutpursuit"] = Field(
+        "graphcut", description="Paper: per-transform binary Potts labelling by s-t min cut. "
+        "'cutpursuit': the released code's KL + d1 total variation over the union of the top-k "
+        "(needs the 'cutpursuit' extra).")
+    p_changed_detected: float = Field(0.8, gt=0, lt=1, description="p(changed) of a supervoxel holding "
+                                      "initially changed points (paper 0.8; released code 0.9).")
+    p_changed_other: float = Field(0.5, gt=0, lt=1, description="p(changed) otherwise (paper 0.5).")
+    min_changed_share: float = Field(
+        0.0, ge=0, le=1, description="A supervoxel 'holds changed points' when more than this share of its "
+        "points is initially changed (paper: any, i.e. 0).")
+    potts_weight: float = Field(1.0, gt=0, description="lambda of the Potts term.")
+    consistency_tolerance: float = Field(
+        0.04, gt=0, description="tau (m): a point is carried onto the other scan by T when T moves it "
+        "within tau of that scan's surface.")
+    consistency_share: float = Field(
+        0.5, gt=0, le=1, description="A supervoxel is consistent under T when at least this share of its "
+        "points is carried onto the other scan by T and less than this share by the identity.")
+    cp_lambda: float = Field(0.0009, gt=0, description="cutpursuit: d1 weight (released code 0.0009).")
+    cp_kl_smoothing: float = Field(0.1, ge=0, description="cutpursuit: KL smoothing (released code 0.1).")
+
+
+class ObjectsConfig(_Strict):
+    """Step 4: fusion, connected components, change type, transforms (``pipeline/objects.py``)."""
+
+    voxel_size: float = Field(0.1, gt=0, description="Connected-component voxel grid (m), paper: 0.1.")
+    min_points: int = Field(30, ge=1, description="Components with fewer points are dropped.")
+    min_extent: float = Field(0.06, ge=0, description="Components whose bounding box diagonal is "
+                              "shorter than this (m) are dropped.")
+    icp_distance: float = Field(0.05, gt=0, description="ICP max correspondence distance (m).")
+    icp_iterations: int = Field(50, ge=1)
+    moved_fitness: float = Field(
+        0.6, gt=0, le=1, description="A two-sided object is 'moved' when a rigid transform carries at "
+        "least this share of each side onto the other; else 'changed'.")
+    min_motion: float = Field(0.03, ge=0, description="A transform moving no point more than this (m) is no motion.")
+    side_min_share: float = Field(
+        0.15, ge=0, le=1, description="A side with less than this share of the object's points counts as absent.")
+
+
+class PipelineConfig(_Strict):
+    """All stages. ``PipelineConfig.model_validate(dict)`` refuses unknown keys."""
+
+    input: InputConfig = InputConfig()
+    views: ViewsConfig = ViewsConfig()
+    detection: DetectionConfig = DetectionConfig()
+    supervoxels: SupervoxelConfig = SupervoxelConfig()
+    descriptor: DescriptorConfig = DescriptorConfig()
+    registration: RegistrationConfig = RegistrationConfig()
+    optimization: OptimizationConfig = OptimizationConfig()
+    objects: ObjectsConfig = ObjectsConfig()
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> "PipelineConfig":
+        """Read a JSON config file (any subset of the keys of :func:`default_config_dict`)."""
+        with open(path, encoding="utf-8") as fh:
+            return cls.model_validate(json.load(fh))
+
+
+def default_config_dict() -> dict:
+    """The defaults of every stage as a JSON-ready dict (what ``ocm config`` prints)."""
+    return PipelineConfig().model_dump(mode="json")

@@ -1,0 +1,38 @@
+"""Per-point descriptors behind one small interface.
+
+A descriptor is any object with a ``name`` and a ``describe`` method::
+
+    describe(points (N, 3) float64 m, colors (N, 3) in [0, 1] or None,
+             normals (N, 3) or None) -> (N, D) float32
+
+It is called once per scan, on the whole (thinned) scan, so that descriptors that need
+scene-level context (the DGCNN's room-normalised coordinates) have it. Rows must be
+comparable across the two scans with the L2 distance. :func:`get_descriptor` builds
+the one a :class:`~pipeline.config.DescriptorConfig` names.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from ..config import DescriptorConfig
+
+
+class Descriptor(Protocol):
+    name: str
+
+    def describe(self, points: np.ndarray, colors: np.ndarray | None,
+                 normals: np.ndarray | None) -> np.ndarray: ...
+
+
+def get_descriptor(config: DescriptorConfig) -> Descriptor:
+    """The descriptor named by ``config.name`` ("fpfh" or "dgcnn")."""
+    if config.name == "fpfh":
+        from .fpfh import FPFHDescriptor
+        return FPFHDescriptor(radius=config.fpfh_radius, normal_radius=config.normal_radius)
+    if config.name == "dgcnn":
+        from .dgcnn import DGCNNDescriptor
+        return DGCNNDescriptor.from_config(config)
+    raise ValueError(f"unknown descriptor {config.name!r}")

@@ -1,0 +1,40 @@
+"""FPFH (Rusu et al. 2009) from Open3D: the default descriptor."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+
+@dataclass(frozen=True)
+class FPFHDescriptor:
+    """Fast Point Feature Histograms, 33-d per point.
+
+    Parameters
+    ----------
+    radius : float
+        Feature radius (m); neighbours within it (at most 100) enter each histogram.
+    normal_radius : float
+        Radius (m) for normal estimation when no normals are given.
+    """
+
+    radius: float = 0.2
+    normal_radius: float = 0.08
+    name: str = "fpfh"
+
+    def describe(self, points: np.ndarray, colors: np.ndarray | None = None,
+                 normals: np.ndarray | None = None) -> np.ndarray:
+        """(N, 3) points -> (N, 33) float32 histograms, L2-normalised (zero rows stay zero)."""
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+        if normals is not None:
+            pcd.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
+        else:
+            pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=self.normal_radius, max_nn=30))
+        feat = o3d.pipelines.registration.compute_fpfh_feature(
+            pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=self.radius, max_nn=100))
+        f = np.asarray(feat.data, dtype=np.float32).T.copy()
+        norm = np.linalg.norm(f, axis=1, keepdims=True)
+        np.divide(f, norm, out=f, where=norm > 0)
+        return f
