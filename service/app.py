@@ -1,0 +1,59 @@
+"""The FastAPI application: ``uvicorn service.app:create_app --factory``."""
+
+from __future__ import annotations
+
+from fastapi import FastAPI
+
+from service import problems
+from service.db import migrate
+from service.logs import setup_logging
+from service.metrics import Metrics, MetricsMiddleware
+from service.routers import health, jobs
+from service.settings import Settings, get_settings
+from service.storage import Storage
+
+DESCRIPTION = """3D scene change detection ("Objects Can Move", Adam et al., ECCV 2022) as a job queue.
+
+Submit a reference scan and a rescan; a worker finds the objects that moved, appeared,
+disappeared or changed, and the result folder is served back. Authenticate with
+`Authorization: Bearer KEY`. Errors are `application/problem+json` (RFC 9457).
+"""
+
+
+def create_app(settings: Settings | None = None, migrate_db: bool = True) -> FastAPI:
+    settings = settings or get_settings()
+    setup_logging(settings.log_level, settings.log_json)
+    app = FastAPI(title="Objects Can Move", version="1.0.0", description=DESCRIPTION,
+                  openapi_url="/openapi.json", docs_url="/docs", redoc_url=None)
+    app.state.settings = settings
+    app.state.storage = Storage(settings.data_dir)
+    app.state.metrics = Metrics(settings)
+    if migrate_db:
+        app.state.storage.ensure()
+        migrate(settings.db_url)
+    problems.install(app)
+    app.add_middleware(MetricsMiddleware)
+    app.include_router(jobs.router)
+    app.include_router(health.router)
+    app.openapi = lambda: _openapi(app)
+    return app
+
+
+def _openapi(app: FastAPI) -> dict:
+    """FastAPI's schema, with every error response as application/problem+json ProblemDetail."""
+    if app.openapi_schema:
+        return app.openapi_schema
+    from fastapi.openapi.utils import get_openapi
+
+    schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+    ref = {"$ref": "#/components/schemas/ProblemDetail"}
+    for item in schema["paths"].values():
+        for op in item.values():
+            for code, resp in op.get("responses", {}).items():
+                if code[0] in "45":
+                    resp["content"] = {problems.PROBLEM_JSON: {"schema": ref}}
+    comps = schema.setdefault("components", {}).setdefault("schemas", {})
+    comps.pop("HTTPValidationError", None)
+    comps.pop("ValidationError", None)
+    app.openapi_schema = schema
+    return schema

@@ -1,0 +1,189 @@
+"""Job state machine on the database, shared by the API and the workers.
+
+queued -> running -> succeeded | failed | cancelled; queued -> cancelled.
+A redelivered message finds its job 'running' (the previous attempt died) and starts it
+over, counting an attempt; past ``max_attempts`` the job fails with 'attempts_exhausted'.
+Every transition is a conditional UPDATE, so two processes never both win one.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+from datetime import datetime, timedelta
+
+from sqlalchemy import and_, func, or_, select, update
+
+from service.db import (CANCELLED, FAILED, FINAL_STATES, QUEUED, RUNNING, SUCCEEDED, Job, session_scope, utcnow)
+from service.schemas import Job as JobOut
+
+
+def job_links(job_id: str) -> dict:
+    base = f"/v1/jobs/{job_id}"
+    return {"self": base, "events": f"{base}/events", "cancel": f"{base}/cancel", "result": f"{base}/result",
+            "archive": f"{base}/archive", "files": f"{base}/files"}
+
+
+def to_out(job: Job) -> JobOut:
+    return JobOut(
+        id=job.id, status=job.status, label=job.label, created_at=job.created_at, started_at=job.started_at,
+        finished_at=job.finished_at, progress={"stage": job.stage, "fraction": round(float(job.fraction or 0.0), 4)},
+        attempts=job.attempts,
+        error={"code": job.error_code, "message": job.error_message or ""} if job.error_code else None,
+        summary=job.summary, timings_s=job.stage_timings or {}, cancel_requested=bool(job.cancel_requested),
+        inputs={k: {"kind": v["kind"], "size": v["size"], "sha256": v["sha256"]} for k, v in (job.inputs or {}).items()},
+        links=job_links(job.id))
+
+
+def get(db_url: str, job_id: str, tenant: str | None = None) -> Job | None:
+    with session_scope(db_url) as s:
+        q = select(Job).where(Job.id == job_id)
+        if tenant is not None:
+            q = q.where(Job.tenant == tenant)
+        return s.scalars(q).first()
+
+
+def encode_cursor(job: Job) -> str:
+    raw = json.dumps([job.created_at.isoformat(), job.id]).encode()
+    return base64.urlsafe_b64encode(raw).decode().rstrip("=")
+
+
+def decode_cursor(cursor: str) -> tuple[datetime, str]:
+    raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4))
+    created, jid = json.loads(raw)
+    return datetime.fromisoformat(created), str(jid)
+
+
+def list_jobs(db_url: str, tenant: str, status: str | None, label: str | None, limit: int,
+              cursor: tuple[datetime, str] | None) -> tuple[list[Job], str | None]:
+    with session_scope(db_url) as s:
+        q = select(Job).where(Job.tenant == tenant)
+        if status:
+            q = q.where(Job.status == status)
+        if label is not None:
+            q = q.where(Job.label == label)
+        if cursor:
+            c_at, c_id = cursor
+            q = q.where(or_(Job.created_at < c_at, and_(Job.created_at == c_at, Job.id < c_id)))
+        rows = list(s.scalars(q.order_by(Job.created_at.desc(), Job.id.desc()).limit(limit + 1)).all())
+    nxt = encode_cursor(rows[limit - 1]) if len(rows) > limit else None
+    return rows[:limit], nxt
+
+
+def count_unfinished(db_url: str, tenant: str) -> int:
+    with session_scope(db_url) as s:
+        return s.scalar(select(func.count()).select_from(Job).where(
+            Job.tenant == tenant, Job.status.in_((QUEUED, RUNNING)))) or 0
+
+
+def counts_by_status(db_url: str) -> dict[str, int]:
+    with session_scope(db_url) as s:
+        return {st: n for st, n in s.execute(select(Job.status, func.count()).group_by(Job.status)).all()}
+
+
+def _update(db_url: str, job_id: str, where, **values) -> bool:
+    values.setdefault("updated_at", utcnow())
+    with session_scope(db_url) as s:
+        res = s.execute(update(Job).where(Job.id == job_id, where).values(**values))
+        return res.rowcount == 1
+
+
+def request_cancel(db_url: str, job_id: str) -> str | None:
+    """Cancel a queued job at once; flag a running one (the worker stops at its next check).
+
+    Returns the status after the call, or None if the job is already final."""
+    now = utcnow()
+    if _update(db_url, job_id, Job.status == QUEUED, status=CANCELLED, cancel_requested=True, finished_at=now,
+               error_code=None):
+        return CANCELLED
+    if _update(db_url, job_id, Job.status == RUNNING, cancel_requested=True):
+        return RUNNING
+    return None
+
+
+# worker side ----------------------------------------------------------------------
+
+class Claim:
+    SKIP = "skip"          # final, deleted: nothing to do (ack)
+    RUN = "run"
+    EXHAUSTED = "exhausted"
+
+
+def claim(db_url: str, job_id: str, max_attempts: int, worker: str) -> tuple[str, Job | None]:
+    """Start an attempt of the job: queued/running -> running, attempts + 1."""
+    with session_scope(db_url) as s:
+        job = s.get(Job, job_id)
+        if job is None or job.status in FINAL_STATES:
+            return Claim.SKIP, job
+        status, attempts = job.status, job.attempts
+    now = utcnow()
+    if job.cancel_requested:
+        _update(db_url, job_id, Job.status.in_((QUEUED, RUNNING)), status=CANCELLED, finished_at=now)
+        return Claim.SKIP, get(db_url, job_id)
+    if attempts >= max_attempts:
+        finish(db_url, job_id, FAILED, error=("attempts_exhausted",
+               f"The job was started {attempts} time(s) and its worker was lost each time "
+               f"(killed, out of memory or past the time limit); giving up after {max_attempts}."))
+        return Claim.EXHAUSTED, get(db_url, job_id)
+    ok = _update(db_url, job_id, and_(Job.status == status, Job.attempts == attempts),
+                 status=RUNNING, attempts=attempts + 1, attempt_started_at=now, worker=worker,
+                 started_at=func.coalesce(Job.started_at, now), stage=None, fraction=0.0, stage_timings={},
+                 error_code=None, error_message=None, summary=None)
+    if not ok:  # someone else moved it meanwhile
+        return Claim.SKIP, get(db_url, job_id)
+    return Claim.RUN, get(db_url, job_id)
+
+
+def progress(db_url: str, job_id: str, stage: str, fraction: float, timings: dict) -> bool:
+    """Write progress; returns whether a cancel was requested."""
+    with session_scope(db_url) as s:
+        s.execute(update(Job).where(Job.id == job_id, Job.status == RUNNING).values(
+            stage=stage, fraction=max(0.0, min(1.0, float(fraction))), stage_timings=timings, updated_at=utcnow()))
+        flag = s.scalar(select(Job.cancel_requested).where(Job.id == job_id))
+    return bool(flag) or flag is None
+
+
+def finish(db_url: str, job_id: str, status: str, error: tuple[str, str] | None = None, summary: dict | None = None,
+           timings: dict | None = None) -> bool:
+    values = dict(status=status, finished_at=utcnow())
+    if error:
+        values.update(error_code=error[0], error_message=error[1][:4000])
+    if summary is not None:
+        values.update(summary=summary)
+    if status == SUCCEEDED:
+        values.update(fraction=1.0)
+    if timings is not None:
+        values.update(stage_timings=timings)
+    return _update(db_url, job_id, Job.status.in_((QUEUED, RUNNING)), **values)
+
+
+def stale_running(db_url: str, older_than_s: float) -> list[Job]:
+    cutoff = utcnow() - timedelta(seconds=older_than_s)
+    with session_scope(db_url) as s:
+        return list(s.scalars(select(Job).where(Job.status == RUNNING, Job.attempt_started_at < cutoff)).all())
+
+
+def requeue(db_url: str, job: Job) -> bool:
+    return _update(db_url, job.id, and_(Job.status == RUNNING, Job.attempts == job.attempts), status=QUEUED)
+
+
+def expired_finished(db_url: str, older_than_s: float) -> list[Job]:
+    cutoff = utcnow() - timedelta(seconds=older_than_s)
+    with session_scope(db_url) as s:
+        return list(s.scalars(select(Job).where(Job.status.in_(FINAL_STATES), Job.finished_at < cutoff,
+                                                Job.files_expired.is_(False))).all())
+
+
+def mark_expired(db_url: str, job_id: str) -> None:
+    _update(db_url, job_id, Job.id == job_id, files_expired=True)
+
+
+def existing_ids(db_url: str, ids: list[str]) -> set[str]:
+    if not ids:
+        return set()
+    with session_scope(db_url) as s:
+        return set(s.scalars(select(Job.id).where(Job.id.in_(ids))).all())
+
+
+def set_webhook(db_url: str, job_id: str, status: str, attempts: int) -> None:
+    _update(db_url, job_id, Job.id == job_id, webhook_status=status, webhook_attempts=attempts)

@@ -1,0 +1,64 @@
+"""RFC 9457 problem details: every error leaves as ``application/problem+json`` with its real status."""
+
+from __future__ import annotations
+
+import logging
+from http import HTTPStatus
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+PROBLEM_JSON = "application/problem+json"
+log = logging.getLogger("ocm.service")
+
+
+class Problem(Exception):
+    """Raise to answer with a problem document."""
+
+    def __init__(self, status: int, detail: str, code: str | None = None, headers: dict | None = None,
+                 title: str | None = None, **extra):
+        super().__init__(detail)
+        self.status = status
+        self.detail = detail
+        self.code = code
+        self.headers = headers or {}
+        self.title = title or HTTPStatus(status).phrase
+        self.extra = extra
+
+
+def problem_response(status: int, detail: str, code: str | None = None, headers: dict | None = None,
+                     title: str | None = None, instance: str | None = None, **extra) -> JSONResponse:
+    body = {"type": f"https://objects-can-move.dev/problems/{code or HTTPStatus(status).phrase.lower().replace(' ', '-')}",
+            "title": title or HTTPStatus(status).phrase, "status": status, "detail": detail}
+    if code:
+        body["code"] = code
+    if instance:
+        body["instance"] = instance
+    body.update(extra)
+    return JSONResponse(body, status_code=status, headers=headers, media_type=PROBLEM_JSON)
+
+
+def install(app: FastAPI) -> None:
+    @app.exception_handler(Problem)
+    async def _problem(request: Request, exc: Problem):
+        return problem_response(exc.status, exc.detail, exc.code, exc.headers, exc.title,
+                                instance=request.url.path, **exc.extra)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException):
+        return problem_response(exc.status_code, str(exc.detail), headers=getattr(exc, "headers", None),
+                                instance=request.url.path)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError):
+        errors = [{"loc": list(map(str, e.get("loc", ()))), "msg": e.get("msg", ""), "type": e.get("type", "")}
+                  for e in exc.errors()]
+        return problem_response(422, "The request is not valid.", "validation_error",
+                                instance=request.url.path, errors=errors)
+
+    @app.exception_handler(Exception)
+    async def _unhandled(request: Request, exc: Exception):
+        log.exception("unhandled error on %s", request.url.path)
+        return problem_response(500, "Internal server error.", "internal_error", instance=request.url.path)

@@ -1,0 +1,300 @@
+"""/v1/jobs: submit, list, read, follow (SSE), cancel, delete, and the result's files."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import os
+import shutil
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Depends, Header, Path as PathParam, Query, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import FileResponse, JSONResponse, Response
+from pydantic import AnyHttpUrl, TypeAdapter, ValidationError
+from sqlalchemy import delete, select
+from sqlalchemy.exc import IntegrityError
+from sse_starlette.sse import EventSourceResponse
+
+from pipeline.config import PipelineConfig  # pydantic only: the service imports no other pipeline module
+from service import jobstore
+from service.auth import Caller, current_caller
+from service.db import FINAL_STATES, QUEUED, RUNNING, SUCCEEDED, Job, new_id, session_scope
+from service.problems import PROBLEM_JSON, Problem
+from service.queue import enqueue_job
+from service.schemas import Job as JobOut, JobForm, JobList, ProblemDetail
+from service.uploads import parse_job_upload
+
+log = logging.getLogger("ocm.service")
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+
+JobId = Annotated[str, PathParam(pattern=r"^[0-9a-f]{32}$", description="Job id (32 hex digits).")]
+
+
+def _problems(*codes: int) -> dict:
+    return {c: {"model": ProblemDetail, "content": {PROBLEM_JSON: {}}} for c in codes}
+
+
+_URL = TypeAdapter(AnyHttpUrl)
+
+
+def _form_schema() -> dict:
+    schema = JobForm.model_json_schema()
+    for name, prop in schema["properties"].items():
+        if "anyOf" in prop:  # Optional[...] -> the plain type, optional by not being required
+            inner = [p for p in prop.pop("anyOf") if p.get("type") != "null"][0]
+            prop.update(inner)
+        prop.pop("default", None)
+        if prop.get("format") == "binary" or prop.get("contentMediaType"):
+            prop.clear()
+            prop.update({"type": "string", "format": "binary"})
+    schema["additionalProperties"] = False
+    schema.pop("title", None)
+    return {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": schema}}}}
+
+
+def _not_found(job_id: str) -> Problem:
+    return Problem(404, f"No job {job_id}.", "not_found")
+
+
+def _load(request: Request, caller: Caller, job_id: str) -> Job:
+    job = jobstore.get(request.app.state.settings.db_url, job_id, caller.tenant)
+    if job is None:  # another tenant's job is a 404 too: its existence is not confirmed
+        raise _not_found(job_id)
+    return job
+
+
+def _accepted(job: Job, replayed: bool = False) -> JSONResponse:
+    headers = {"Location": f"/v1/jobs/{job.id}"}
+    if replayed:
+        headers["Idempotent-Replayed"] = "true"
+    return JSONResponse(jobstore.to_out(job).model_dump(mode="json"), status_code=202, headers=headers)
+
+
+@router.post("", status_code=202, response_model=JobOut, summary="Submit a job",
+             openapi_extra=_form_schema(),
+             responses={202: {"description": "Accepted; Location: /v1/jobs/{id}",
+                              "headers": {"Location": {"schema": {"type": "string"}}}},
+                        **_problems(400, 401, 413, 415, 422, 429, 503)})
+async def submit(request: Request, caller: Annotated[Caller, Depends(current_caller)],
+                 idempotency_key: Annotated[str | None, Header(max_length=200, description=(
+                     "Same key + same payload returns the same job; same key + other payload: 422."))] = None):
+    app = request.app
+    settings, storage = app.state.settings, app.state.storage
+    if await run_in_threadpool(jobstore.count_unfinished, settings.db_url, caller.tenant) >= settings.max_queued_per_tenant:
+        raise Problem(429, f"More than {settings.max_queued_per_tenant} unfinished jobs; retry later.",
+                      "too_many_jobs", {"Retry-After": "30"})
+    staging = await run_in_threadpool(storage.new_upload_dir)
+    committed = False
+    try:
+        parsed = await parse_job_upload(request, staging, settings.max_upload_bytes)
+        for req in ("reference", "rescan"):
+            if req not in parsed.files:
+                raise Problem(422, f"The file {req!r} is required.", "missing_field", field=req)
+        config = None
+        if parsed.fields.get("config", "").strip():
+            try:
+                config = json.loads(parsed.fields["config"])
+            except json.JSONDecodeError as e:
+                raise Problem(422, f"config is not JSON: {e}", "bad_config")
+            if not isinstance(config, dict):
+                raise Problem(422, "config must be a JSON object.", "bad_config")
+            try:
+                PipelineConfig.model_validate(config)
+            except ValidationError as e:
+                raise Problem(422, "config does not validate: " + "; ".join(
+                    f"{'.'.join(map(str, err['loc']))}: {err['msg']}" for err in e.errors()), "bad_config",
+                    errors=[{"loc": list(map(str, err["loc"])), "msg": err["msg"]} for err in e.errors()])
+        callback = parsed.fields.get("callback_url") or None
+        if callback:
+            try:
+                _URL.validate_python(callback)
+            except ValidationError:
+                raise Problem(422, "callback_url must be an http(s) URL.", "bad_callback_url")
+        label = parsed.fields.get("label") or None
+
+        if idempotency_key:
+            prior = await run_in_threadpool(_by_idempotency_key, settings.db_url, caller.tenant, idempotency_key)
+            if prior is not None:
+                if prior.request_hash != parsed.digest:
+                    raise Problem(422, "This Idempotency-Key was used with another payload.", "idempotency_mismatch")
+                return _accepted(prior, replayed=True)
+
+        job_id = new_id()
+        inputs = {k: {"file": f"{k}.{v['kind']}", "kind": v["kind"], "size": v["size"], "sha256": v["sha256"]}
+                  for k, v in parsed.files.items()}
+        await run_in_threadpool(storage.commit_upload, staging, job_id)
+        committed = True
+        job = Job(id=job_id, tenant=caller.tenant, status=QUEUED, label=label, config=config, inputs=inputs,
+                  callback_url=callback, idempotency_key=idempotency_key, request_hash=parsed.digest)
+        try:
+            await run_in_threadpool(_insert, settings.db_url, job)
+        except IntegrityError:  # a concurrent request with the same Idempotency-Key won
+            await run_in_threadpool(storage.remove_job, job_id)
+            prior = await run_in_threadpool(_by_idempotency_key, settings.db_url, caller.tenant, idempotency_key)
+            if prior is None or prior.request_hash != parsed.digest:
+                raise Problem(422, "This Idempotency-Key was used with another payload.", "idempotency_mismatch")
+            return _accepted(prior, replayed=True)
+        try:
+            await run_in_threadpool(enqueue_job, settings.broker_url, settings.queue, job_id)
+        except Exception as e:
+            log.error("broker unavailable, job withdrawn: %s", e, extra={"job_id": job_id})
+            await run_in_threadpool(_withdraw, settings.db_url, storage, job_id)
+            raise Problem(503, "The job queue is unavailable; nothing was queued, retry later.",
+                          "broker_unavailable", {"Retry-After": "10"})
+        app.state.metrics.submitted.inc()
+        app.state.metrics.upload_bytes.inc(sum(v["size"] for v in parsed.files.values()))
+        log.info("job queued", extra={"job_id": job_id, "tenant": caller.tenant})
+        return _accepted(job)
+    finally:
+        if not committed:
+            await run_in_threadpool(shutil.rmtree, staging, True)
+
+
+def _by_idempotency_key(db_url: str, tenant: str, key: str) -> Job | None:
+    with session_scope(db_url) as s:
+        return s.scalars(select(Job).where(Job.tenant == tenant, Job.idempotency_key == key)).first()
+
+
+def _insert(db_url: str, job: Job) -> None:
+    with session_scope(db_url) as s:
+        s.add(job)
+
+
+def _withdraw(db_url: str, storage, job_id: str) -> None:
+    with session_scope(db_url) as s:
+        s.execute(delete(Job).where(Job.id == job_id))
+    storage.remove_job(job_id)
+
+
+@router.get("", response_model=JobList, summary="The caller's jobs, newest first", responses=_problems(400, 401, 422))
+def list_jobs(request: Request, caller: Annotated[Caller, Depends(current_caller)],
+              status: Annotated[Literal["queued", "running", "succeeded", "failed", "cancelled"] | None, Query()] = None,
+              label: Annotated[str | None, Query(max_length=500)] = None,
+              limit: Annotated[int, Query(ge=1, le=100)] = 20,
+              cursor: Annotated[str | None, Query(max_length=500)] = None) -> JobList:
+    cur = None
+    if cursor:
+        try:
+            cur = jobstore.decode_cursor(cursor)
+        except Exception:
+            raise Problem(400, "Malformed cursor.", "bad_cursor")
+    rows, nxt = jobstore.list_jobs(request.app.state.settings.db_url, caller.tenant, status, label, limit, cur)
+    return JobList(items=[jobstore.to_out(r) for r in rows], next_cursor=nxt)
+
+
+@router.get("/{job_id}", response_model=JobOut, summary="A job", responses=_problems(401, 404, 422))
+def get_job(request: Request, job_id: JobId, caller: Annotated[Caller, Depends(current_caller)]) -> JobOut:
+    return jobstore.to_out(_load(request, caller, job_id))
+
+
+@router.get("/{job_id}/events", summary="Server-Sent Events: the current state, then every change until final",
+            response_class=Response,
+            responses={200: {"description": "event: job, data: the job as JSON",
+                             "content": {"text/event-stream": {"schema": {"type": "string"}}}},
+                       **_problems(401, 404, 422)})
+async def job_events(request: Request, job_id: JobId, caller: Annotated[Caller, Depends(current_caller)]):
+    settings = request.app.state.settings
+    await run_in_threadpool(_load, request, caller, job_id)
+
+    async def stream():
+        last = None
+        n = 0
+        while True:
+            job = await run_in_threadpool(jobstore.get, settings.db_url, job_id, caller.tenant)
+            if job is None:
+                yield {"event": "deleted", "data": json.dumps({"id": job_id})}
+                return
+            data = jobstore.to_out(job).model_dump_json()
+            if data != last:
+                n += 1
+                last = data
+                yield {"event": "job", "id": str(n), "data": data}
+            if job.status in FINAL_STATES:
+                return
+            await asyncio.sleep(settings.sse_poll_s)
+
+    return EventSourceResponse(stream(), ping=15, send_timeout=30)
+
+
+@router.post("/{job_id}/cancel", status_code=202, response_model=JobOut, summary="Cooperative cancel",
+             responses=_problems(401, 404, 409, 422))
+def cancel_job(request: Request, job_id: JobId, caller: Annotated[Caller, Depends(current_caller)]):
+    db_url = request.app.state.settings.db_url
+    job = _load(request, caller, job_id)
+    if job.status in FINAL_STATES or jobstore.request_cancel(db_url, job_id) is None:
+        job = jobstore.get(db_url, job_id)
+        raise Problem(409, f"The job is already {job.status if job else 'gone'}.", "job_final")
+    return JSONResponse(jobstore.to_out(jobstore.get(db_url, job_id)).model_dump(mode="json"), status_code=202)
+
+
+@router.delete("/{job_id}", status_code=204, summary="Remove the job and its files (409 while it runs)",
+               response_class=Response, responses=_problems(401, 404, 409, 422))
+def delete_job(request: Request, job_id: JobId, caller: Annotated[Caller, Depends(current_caller)]):
+    settings, storage = request.app.state.settings, request.app.state.storage
+    _load(request, caller, job_id)
+    with session_scope(settings.db_url) as s:
+        n = s.execute(delete(Job).where(Job.id == job_id, Job.tenant == caller.tenant, Job.status != RUNNING)).rowcount
+    if n != 1:
+        if jobstore.get(settings.db_url, job_id, caller.tenant) is None:
+            raise _not_found(job_id)
+        raise Problem(409, "The job is running; cancel it first.", "job_running")
+    storage.remove_job(job_id)
+    return Response(status_code=204)
+
+
+def _succeeded(request: Request, caller: Caller, job_id: str) -> Job:
+    job = _load(request, caller, job_id)
+    if job.status != SUCCEEDED:
+        raise Problem(409, f"The job is {job.status}; results exist once it has succeeded.", "not_succeeded",
+                      job_status=job.status)
+    if job.files_expired:
+        raise Problem(404, "The job's files were removed by the retention policy.", "files_expired")
+    return job
+
+
+def _file(request: Request, path, media_type: str, filename: str | None = None) -> Response:
+    st = os.stat(path)
+    resp = FileResponse(path, media_type=media_type, stat_result=st, filename=filename)
+    inm = request.headers.get("if-none-match")
+    if inm and resp.headers.get("etag") in [t.strip() for t in inm.split(",")] + (["*"] if inm.strip() == "*" else []):
+        return Response(status_code=304, headers={"etag": resp.headers["etag"]})
+    return resp
+
+
+_FILE_RESPONSES = {200: {"content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}},
+                   206: {"description": "Partial content (Range)"}, 304: {"description": "Not modified (ETag)"},
+                   **_problems(401, 404, 409, 422)}
+
+
+@router.get("/{job_id}/result", summary="The pipeline's result.json (409 until succeeded)",
+            response_class=Response,
+            responses={200: {"content": {"application/json": {"schema": {"type": "object"}}}},
+                       **_problems(401, 404, 409, 422)})
+def get_result(request: Request, job_id: JobId, caller: Annotated[Caller, Depends(current_caller)]):
+    _succeeded(request, caller, job_id)
+    path = request.app.state.storage.resolve_result_file(job_id, "result.json")
+    if path is None:
+        raise Problem(404, "result.json is missing.", "not_found")
+    return _file(request, path, "application/json")
+
+
+@router.get("/{job_id}/files/{path:path}", summary="A file of the result folder (Range and ETag)",
+            response_class=Response, responses=_FILE_RESPONSES)
+def get_file(request: Request, job_id: JobId, path: str, caller: Annotated[Caller, Depends(current_caller)]):
+    _succeeded(request, caller, job_id)
+    p = request.app.state.storage.resolve_result_file(job_id, path)
+    if p is None:
+        raise Problem(404, f"No file {path!r} in the result.", "not_found")
+    media = "application/json" if p.suffix == ".json" else "application/octet-stream"
+    return _file(request, p, media)
+
+
+@router.get("/{job_id}/archive", summary="The result folder as a zip", response_class=Response,
+            responses={200: {"content": {"application/zip": {"schema": {"type": "string", "format": "binary"}}}},
+                       **_problems(401, 404, 409, 422)})
+def get_archive(request: Request, job_id: JobId, caller: Annotated[Caller, Depends(current_caller)]):
+    _succeeded(request, caller, job_id)
+    path = request.app.state.storage.archive(job_id)
+    return _file(request, path, "application/zip", filename=f"ocm-{job_id}.zip")

@@ -1,0 +1,190 @@
+"""Streaming multipart parser for ``POST /v1/jobs``: parts go straight to disk, never whole into memory.
+
+Each file part is written into a staging folder while its SHA-256 is computed; its first bytes
+are sniffed as soon as they arrive, so a file that is not geometry (415) or too large (413) is
+refused before the rest is stored and before any job exists.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from python_multipart.multipart import MultipartParser, parse_options_header
+from starlette.requests import ClientDisconnect, Request
+
+from service.problems import Problem
+from service.sniff import GEOMETRY, SNIFF_BYTES, sniff
+
+FILE_FIELDS = {
+    "reference": GEOMETRY,
+    "rescan": GEOMETRY,
+    "poses": ("json",),
+    "rescan_to_reference": ("json", "xyz"),  # a 4x4 matrix: JSON or 16 numbers as text
+}
+TEXT_FIELDS = {"config": 1 << 20, "callback_url": 2000, "label": 500}
+DRAIN_LIMIT = 64 << 20  # after refusing, read at most this much more so the client sees the answer
+
+
+@dataclass
+class _Part:
+    name: str = ""
+    filename: str | None = None
+    path: Path | None = None
+    fh: object = None
+    head: bytearray = field(default_factory=bytearray)
+    size: int = 0
+    sha: object = field(default_factory=hashlib.sha256)
+    kind: str | None = None
+    text: bytearray = field(default_factory=bytearray)
+
+
+@dataclass
+class ParsedUpload:
+    files: dict[str, dict]  # name -> {"path", "kind", "size", "sha256", "filename"}
+    fields: dict[str, str]
+    digest: str  # of everything received, for Idempotency-Key comparison
+
+
+class _Collector:
+    def __init__(self, staging: Path, max_bytes: int):
+        self.staging = staging
+        self.max_bytes = max_bytes
+        self.cur: _Part | None = None
+        self.hname = bytearray()
+        self.hval = bytearray()
+        self.headers: dict[str, bytes] = {}
+        self.files: dict[str, dict] = {}
+        self.fields: dict[str, str] = {}
+        self.seen: set[str] = set()
+
+    # python-multipart callbacks ------------------------------------------------
+    def on_part_begin(self):
+        self.cur = _Part()
+        self.headers = {}
+
+    def on_header_field(self, data, start, end):
+        self.hname += data[start:end]
+
+    def on_header_value(self, data, start, end):
+        self.hval += data[start:end]
+
+    def on_header_end(self):
+        self.headers[bytes(self.hname).decode("latin-1").lower()] = bytes(self.hval)
+        self.hname.clear()
+        self.hval.clear()
+
+    def on_headers_finished(self):
+        disp, opts = parse_options_header(self.headers.get("content-disposition", b""))
+        name = opts.get(b"name", b"").decode("utf-8", "replace")
+        filename = opts.get(b"filename")
+        part = self.cur
+        part.name = name
+        part.filename = filename.decode("utf-8", "replace") if filename is not None else None
+        if name not in FILE_FIELDS and name not in TEXT_FIELDS:
+            raise Problem(422, f"Unknown form field {name!r}.", "unknown_field")
+        if name in self.seen:
+            raise Problem(422, f"Form field {name!r} given twice.", "duplicate_field")
+        self.seen.add(name)
+        if name in FILE_FIELDS:
+            part.path = self.staging / f".{name}.part"
+            part.fh = open(part.path, "wb")
+
+    def on_part_data(self, data, start, end):
+        part = self.cur
+        chunk = data[start:end]
+        if part.fh is None:  # a text field
+            part.text += chunk
+            if len(part.text) > TEXT_FIELDS[part.name]:
+                raise Problem(422, f"Form field {part.name!r} is longer than {TEXT_FIELDS[part.name]} bytes.",
+                              "field_too_long")
+            return
+        part.size += len(chunk)
+        if part.size > self.max_bytes:
+            raise Problem(413, f"File {part.name!r} exceeds the upload limit of {self.max_bytes} bytes.",
+                          "file_too_large", max_bytes=self.max_bytes)
+        if part.kind is None:
+            part.head += chunk[: SNIFF_BYTES - len(part.head)]
+            if len(part.head) >= SNIFF_BYTES:
+                self._check_kind(part)
+        part.sha.update(chunk)
+        part.fh.write(chunk)
+
+    def on_part_end(self):
+        part = self.cur
+        if part.fh is None:
+            try:
+                self.fields[part.name] = bytes(part.text).decode("utf-8")
+            except UnicodeDecodeError:
+                raise Problem(422, f"Form field {part.name!r} is not UTF-8.", "bad_field")
+            return
+        if part.kind is None:
+            self._check_kind(part)
+        part.fh.close()
+        part.fh = None
+        ext = "json" if part.kind == "json" else part.kind
+        final = self.staging / f"{part.name}.{ext}"
+        part.path.replace(final)
+        self.files[part.name] = {"path": final, "kind": part.kind, "size": part.size,
+                                 "sha256": part.sha.hexdigest(), "filename": part.filename}
+        self.cur = None
+
+    def _check_kind(self, part: _Part):
+        kind = sniff(bytes(part.head))
+        allowed = FILE_FIELDS[part.name]
+        if kind not in allowed:
+            what = "empty" if not part.head else (kind or "unknown")
+            raise Problem(415, f"File {part.name!r} is {what}, not one of: {', '.join(allowed)}.",
+                          "unsupported_media_type", field=part.name, detected=kind)
+        part.kind = kind
+
+    def close(self):
+        if self.cur is not None and self.cur.fh is not None:
+            self.cur.fh.close()
+
+
+async def parse_job_upload(request: Request, staging: Path, max_bytes: int) -> ParsedUpload:
+    ctype, opts = parse_options_header(request.headers.get("content-type", ""))
+    if ctype != b"multipart/form-data":
+        raise Problem(415, "POST /v1/jobs takes multipart/form-data.", "unsupported_media_type")
+    boundary = opts.get(b"boundary")
+    if not boundary:
+        raise Problem(400, "multipart/form-data without a boundary.", "bad_request")
+    col = _Collector(staging, max_bytes)
+    callbacks = {k: getattr(col, k) for k in ("on_part_begin", "on_part_data", "on_part_end", "on_header_field",
+                                              "on_header_value", "on_header_end", "on_headers_finished")}
+    parser = MultipartParser(boundary, callbacks)
+    stream = request.stream()
+    try:
+        async for chunk in stream:
+            if chunk:
+                parser.write(chunk)
+        parser.finalize()
+    except Problem:
+        col.close()
+        await _drain(stream)
+        raise
+    except ClientDisconnect:
+        col.close()
+        raise Problem(400, "The client went away during the upload.", "client_disconnected")
+    except Exception as e:  # malformed multipart
+        col.close()
+        raise Problem(400, f"Malformed multipart body: {e}", "bad_multipart")
+    finally:
+        col.close()
+    digest = hashlib.sha256(json.dumps(
+        {"files": {k: v["sha256"] for k, v in col.files.items()}, "fields": col.fields}, sort_keys=True).encode())
+    return ParsedUpload(col.files, col.fields, digest.hexdigest())
+
+
+async def _drain(stream) -> None:
+    n = 0
+    try:
+        async for chunk in stream:
+            n += len(chunk)
+            if n > DRAIN_LIMIT:
+                break
+    except Exception:
+        pass

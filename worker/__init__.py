@@ -1,0 +1,1 @@
+"""Celery workers: the one task that runs a job through ``pipeline.detect_changes``."""

@@ -1,0 +1,31 @@
+"""``ocm worker``: a Celery worker (and, with --beat, the periodic cleanup) over the job queue."""
+
+from __future__ import annotations
+
+import argparse
+import socket
+
+
+def main(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="ocm worker", description="Run a Celery worker for the job queue.")
+    p.add_argument("--concurrency", "-c", type=int, default=1, help="Jobs run at once (pool processes).")
+    p.add_argument("--loglevel", "-l", default="INFO")
+    p.add_argument("--beat", action="store_true", help="Also run the periodic cleanup scheduler (run one per deployment).")
+    p.add_argument("--hostname", "-n", default=None, help="Worker name (default ocm@<host>-<pid>).")
+    p.add_argument("--pool", default="prefork", choices=["prefork", "solo", "threads"])
+    args = p.parse_args(argv)
+
+    from service.settings import get_settings
+    from worker.app import app
+
+    s = get_settings()
+    import os
+
+    name = args.hostname or f"ocm@{socket.gethostname()}-{os.getpid()}"
+    wargs = ["worker", f"--concurrency={args.concurrency}", f"--loglevel={args.loglevel}", f"--pool={args.pool}",
+             "-Q", f"{s.queue},{s.queue}.webhooks", "-n", name, "--without-gossip", "--without-mingle"]
+    if args.beat:
+        wargs += ["-B", "-s", str((s.data_dir / "celerybeat-schedule").resolve())]
+        s.data_dir.mkdir(parents=True, exist_ok=True)
+    app.worker_main(wargs)
+    return 0

@@ -1,0 +1,182 @@
+"""The job task: takes a job id only; everything else comes from the database and the job folder."""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import time
+import uuid
+
+import httpx
+from celery.exceptions import SoftTimeLimitExceeded
+from pydantic import ValidationError
+
+from pipeline import Cancelled, InputError, detect_changes
+from service import jobstore
+from service.db import CANCELLED, FAILED, SUCCEEDED, migrate
+from service.logs import job_id_var
+from service.maintenance import cleanup as _cleanup
+from service.queue import CLEANUP, DELIVER_WEBHOOK, RUN_JOB
+from service.settings import get_settings
+from service.storage import Storage
+from service.webhooks import signed_request, webhook_secret
+from worker.app import app
+
+log = logging.getLogger("ocm.worker")
+CHANGE_KINDS = ("moved", "added", "removed", "changed")
+
+
+class ProgressReporter:
+    """The pipeline's progress callback: throttled writes to the job, cancel checks, stage timings."""
+
+    def __init__(self, db_url: str, job_id: str, interval_s: float):
+        self.db_url, self.job_id, self.interval = db_url, job_id, interval_s
+        self.last_write = 0.0
+        self.stage = None
+        self.stage_t0 = time.perf_counter()
+        self.timings: dict[str, float] = {}
+
+    def __call__(self, stage: str, fraction: float) -> None:
+        now = time.perf_counter()
+        changed = stage != self.stage
+        if changed:
+            if self.stage is not None:
+                self.timings[self.stage] = round(self.timings.get(self.stage, 0.0) + now - self.stage_t0, 3)
+            self.stage, self.stage_t0 = stage, now
+        if changed or now - self.last_write >= self.interval:
+            self.last_write = now
+            if jobstore.progress(self.db_url, self.job_id, stage, fraction, self.timings):
+                raise Cancelled("cancel requested")
+
+    def close(self) -> dict:
+        if self.stage is not None:
+            self.timings[self.stage] = round(self.timings.get(self.stage, 0.0) + time.perf_counter() - self.stage_t0, 3)
+            self.stage = None
+        return self.timings
+
+
+def summarize(result: dict) -> dict:
+    objs = result.get("objects", [])
+    out = {"objects": len(objs)}
+    for k in CHANGE_KINDS:
+        out[k] = sum(1 for o in objs if o.get("change") == k)
+    return out
+
+
+@app.task(name=RUN_JOB, bind=True)
+def run_job(self, job_id: str) -> str:
+    settings = get_settings()
+    db = settings.db_url
+    migrate(db)
+    token = job_id_var.set(job_id)
+    try:
+        return _run(self, settings, db, job_id)
+    finally:
+        job_id_var.reset(token)
+
+
+def _run(task, settings, db: str, job_id: str) -> str:
+    storage = Storage(settings.data_dir)
+    worker = f"{task.request.hostname}:{os.getpid()}"
+    outcome, job = jobstore.claim(db, job_id, settings.max_attempts, worker)
+    if outcome == jobstore.Claim.SKIP:
+        log.info("nothing to do: job %s", job.status if job else "deleted")
+        if job is not None and job.status == CANCELLED:
+            _notify(settings, job_id)
+        return "skipped"
+    if outcome == jobstore.Claim.EXHAUSTED:
+        log.warning("attempt cap reached", extra={"attempt": job.attempts})
+        _notify(settings, job_id)
+        return FAILED
+    log.info("job started", extra={"attempt": job.attempts})
+
+    job_dir = storage.job_dir(job_id)
+    # a redelivered job starts over cleanly: nothing of an earlier attempt is kept
+    shutil.rmtree(storage.result_dir(job_id), ignore_errors=True)
+    (job_dir / "archive.zip").unlink(missing_ok=True)
+    for p in job_dir.glob(".result-*"):
+        shutil.rmtree(p, ignore_errors=True)
+    inputs = storage.inputs_dir(job_id)
+    files = {k: inputs / v["file"] for k, v in (job.inputs or {}).items()}
+    reporter = ProgressReporter(db, job_id, settings.progress_interval_s)
+    tmp = job_dir / f".result-{uuid.uuid4().hex[:8]}"
+    status, error, summary = FAILED, None, None
+    t0 = time.perf_counter()
+    try:
+        if jobstore.progress(db, job_id, "load", 0.0, {}):
+            raise Cancelled("cancel requested")
+        result = detect_changes(files["reference"], files["rescan"], poses=files.get("poses"), config=job.config,
+                                progress=reporter, rescan_to_reference=files.get("rescan_to_reference"))
+        result.write(tmp)
+        os.replace(tmp, storage.result_dir(job_id))
+        summary = summarize(result.to_dict())
+        status = SUCCEEDED
+    except Cancelled:
+        status = CANCELLED
+    except InputError as e:
+        error = (getattr(e, "code", "bad_input") or "bad_input", str(e))
+    except ValidationError as e:
+        error = ("bad_config", f"config does not validate: {e.errors()[0].get('msg', e)}")
+    except SoftTimeLimitExceeded:
+        error = ("timeout", f"The job ran past the time limit of {settings.soft_time_limit_s} s.")
+    except MemoryError:
+        error = ("out_of_memory", "The job ran out of memory.")
+    except Exception as e:  # a bug or an unreadable file the loaders did not catch: fail this job, go on
+        log.exception("job crashed")
+        error = ("internal_error", f"{type(e).__name__}: {e}")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    timings = reporter.close()
+    timings["total"] = round(time.perf_counter() - t0, 3)
+    jobstore.finish(db, job_id, status, error=error, summary=summary, timings=timings)
+    log.info("job %s", status, extra={"status": status, "code": error[0] if error else None})
+    _notify(settings, job_id)
+    return status
+
+
+def _notify(settings, job_id: str) -> None:
+    job = jobstore.get(settings.db_url, job_id)
+    if job is not None and job.callback_url:
+        _deliver(settings, job_id, f"msg_{job_id}_{job.status}", 1)
+
+
+def _deliver(settings, job_id: str, msg_id: str, attempt: int) -> None:
+    """One delivery attempt; on failure the next is scheduled with exponential backoff."""
+    job = jobstore.get(settings.db_url, job_id)
+    if job is None or not job.callback_url:
+        return
+    body, headers = signed_request(webhook_secret(settings), jobstore.to_out(job).model_dump(mode="json"), msg_id)
+    ok, detail = False, ""
+    try:
+        r = httpx.post(job.callback_url, content=body, headers=headers, timeout=settings.webhook_timeout_s,
+                       follow_redirects=False)
+        ok, detail = 200 <= r.status_code < 300, str(r.status_code)
+    except httpx.HTTPError as e:
+        detail = type(e).__name__
+    if ok:
+        jobstore.set_webhook(settings.db_url, job_id, "delivered", attempt)
+        log.info("webhook delivered", extra={"job_id": job_id, "attempt": attempt})
+        return
+    if attempt >= settings.webhook_max_attempts:
+        jobstore.set_webhook(settings.db_url, job_id, "failed", attempt)
+        log.warning("webhook gave up: %s", detail, extra={"job_id": job_id, "attempt": attempt})
+        return
+    jobstore.set_webhook(settings.db_url, job_id, "retrying", attempt)
+    delay = settings.webhook_backoff_s * 2 ** (attempt - 1)
+    log.info("webhook failed (%s), retry in %.1fs", detail, delay, extra={"job_id": job_id, "attempt": attempt})
+    deliver_webhook.apply_async(args=[job_id, msg_id, attempt + 1], countdown=delay,
+                                queue=settings.queue + ".webhooks")
+
+
+@app.task(name=DELIVER_WEBHOOK, acks_late=True)
+def deliver_webhook(job_id: str, msg_id: str, attempt: int) -> None:
+    settings = get_settings()
+    _deliver(settings, job_id, msg_id, attempt)
+
+
+@app.task(name=CLEANUP)
+def cleanup() -> dict:
+    settings = get_settings()
+    migrate(settings.db_url)
+    return _cleanup(settings)
