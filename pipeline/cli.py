@@ -1,0 +1,181 @@
+"""The ``ocm`` command line.
+
+    ocm detect REFERENCE RESCAN [--poses P] [--rescan-to-reference T] [--config FILE] --out DIR
+    ocm config                      print the default configuration as JSON
+    ocm synth --out DIR --seed N    write a synthetic scan pair with ground truth
+    ocm serve | worker | keys ...   the service (see docs/SERVICE.md)
+
+Exit codes: 0 done, 2 bad input (one line naming the problem), 1 internal error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+from .config import PipelineConfig, default_config_dict
+from .errors import InputError
+
+SERVICE_COMMANDS = ("serve", "worker", "keys", "db")
+
+
+def _fail(msg: str, code: int = 2) -> int:
+    print(f"ocm: error: {msg}", file=sys.stderr)
+    return code
+
+
+def _load_config(path: str | None, overrides: dict) -> PipelineConfig:
+    from pydantic import ValidationError
+    data: dict = {}
+    if path:
+        p = Path(path)
+        if not p.is_file():
+            raise InputError(f"config: file not found: {p}", "missing_file")
+        try:
+            data = json.loads(p.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise InputError(f"config: {p.name} is not valid JSON ({str(exc).splitlines()[0]})", "bad_config") from None
+        if not isinstance(data, dict):
+            raise InputError("config: the file must hold a JSON object", "bad_config")
+    for dotted, value in overrides.items():
+        section, key = dotted.split(".")
+        data.setdefault(section, {})[key] = value
+    try:
+        return PipelineConfig.model_validate(data)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        where = ".".join(str(x) for x in err["loc"])
+        raise InputError(f"config: {where}: {err['msg']}", "bad_config") from None
+
+
+def print_objects(result: dict, file=sys.stdout) -> None:
+    """The table of objects of a result.json dict."""
+    objs = result.get("objects", [])
+    print(f"{len(objs)} changed object(s)", file=file)
+    if not objs:
+        return
+    print(f"{'id':>3}  {'change':<8} {'score':>5}  {'points ref/rescan':>17}  {'centroid (m)':<22} motion", file=file)
+    import numpy as np
+    for o in objs:
+        side = o["rescan"] or o["reference"]
+        c = "(" + ", ".join(f"{v:.2f}" for v in side["centroid"]) + ")"
+        n = f"{(o['reference'] or {}).get('num_points', 0)}/{(o['rescan'] or {}).get('num_points', 0)}"
+        motion = ""
+        if o.get("transform"):
+            m = np.asarray(o["transform"])
+            ang = np.degrees(np.arccos(np.clip((np.trace(m[:3, :3]) - 1) / 2, -1, 1)))
+            ctr = np.asarray(o["reference"]["centroid"])
+            shift = np.linalg.norm(m[:3, :3] @ ctr + m[:3, 3] - ctr)
+            motion = f"{shift:.2f} m, {ang:.1f} deg"
+        print(f"{o['id']:>3}  {o['change']:<8} {o['score']:>5.2f}  {n:>17}  {c:<22} {motion}", file=file)
+
+
+def _cmd_detect(args) -> int:
+    overrides = {}
+    if args.descriptor:
+        overrides["descriptor.name"] = args.descriptor
+    if args.optimizer:
+        overrides["optimization.method"] = args.optimizer
+    cfg = _load_config(args.config, overrides)
+    from tqdm import tqdm
+
+    from .pipeline import detect_changes
+    bar = tqdm(total=1000, disable=args.quiet, bar_format="{desc:<14} {percentage:3.0f}%|{bar}| {elapsed}",
+               file=sys.stderr)
+
+    def progress(stage: str, fraction: float) -> None:
+        bar.set_description_str(stage)
+        bar.n = int(fraction * 1000)
+        bar.refresh()
+
+    try:
+        result = detect_changes(args.reference, args.rescan, poses=args.poses, config=cfg, progress=progress,
+                                rescan_to_reference=args.rescan_to_reference, keep_stages=args.debug)
+    finally:
+        bar.close()
+    out = result.write(args.out, debug=args.debug)
+    if not args.quiet:
+        print_objects(result.to_dict())
+        t = result.timings_s
+        print(f"wrote {out}/result.json in {t['total']:.1f} s "
+              f"({', '.join(f'{k} {v:.1f}' for k, v in t.items() if k != 'total')})")
+    return 0
+
+
+def _cmd_config(args) -> int:
+    print(json.dumps(default_config_dict(), indent=2))
+    return 0
+
+
+def _cmd_synth(args) -> int:
+    from .synth import SynthConfig, make_pair, write_pair
+    from pydantic import ValidationError
+    kw = {}
+    if args.point_cloud:
+        kw["point_cloud"] = True
+    try:
+        cfg = SynthConfig(**kw)
+    except ValidationError as exc:
+        raise InputError(f"synth: {exc.errors()[0]['msg']}", "bad_config") from None
+    pair = make_pair(args.seed, cfg)
+    write_pair(pair, args.out)
+    if not args.quiet:
+        print(f"wrote synthetic pair (seed {args.seed}) to {args.out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="ocm", description="3D change detection: which objects moved, "
+                                "were added or removed between two scans (Objects Can Move, ECCV 2022).")
+    sub = p.add_subparsers(dest="command", required=True)
+    d = sub.add_parser("detect", help="detect changed objects between two scans")
+    d.add_argument("reference", help="reference scan (mesh or point cloud)")
+    d.add_argument("rescan", help="rescan (mesh or point cloud)")
+    d.add_argument("--poses", help="poses JSON or 3RScan scene folder (default: generated views)")
+    d.add_argument("--rescan-to-reference", help="4x4 rescan-to-reference transform (JSON or text)")
+    d.add_argument("--config", help="JSON configuration (see `ocm config`)")
+    d.add_argument("--descriptor", choices=["fpfh", "dgcnn"], help="override descriptor.name")
+    d.add_argument("--optimizer", choices=["graphcut", "cutpursuit"], help="override optimization.method")
+    d.add_argument("--out", required=True, help="result folder")
+    d.add_argument("--debug", action="store_true", help="also write every stage's results under OUT/stages/")
+    d.add_argument("--quiet", action="store_true", help="no progress bar, no table")
+    d.set_defaults(func=_cmd_detect)
+    c = sub.add_parser("config", help="print the default configuration as JSON")
+    c.set_defaults(func=_cmd_config)
+    s = sub.add_parser("synth", help="write a synthetic scan pair with ground truth")
+    s.add_argument("--out", required=True)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--point-cloud", action="store_true", help="point clouds instead of meshes")
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=_cmd_synth)
+    for name in SERVICE_COMMANDS:
+        sub.add_parser(name, help=f"service: `ocm {name} --help`", add_help=False)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in SERVICE_COMMANDS:
+        try:
+            from service.cli import main as service_main
+        except ImportError as exc:
+            return _fail(f"the service is not installed ({exc}); pip install '.[service]'")
+        return service_main(argv)
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except InputError as exc:
+        return _fail(str(exc).splitlines()[0] if str(exc) else "bad input")
+    except KeyboardInterrupt:
+        return _fail("interrupted", 130)
+    except Exception as exc:  # internal error: one line, the traceback only on request
+        if os.environ.get("OCM_TRACEBACK"):
+            raise
+        return _fail(f"internal error: {type(exc).__name__}: {exc} (set OCM_TRACEBACK=1 for details)", 1)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,269 @@
+"""Step 4: from changed points to objects with a change type and a transform.
+
+1. **Fuse.** The changed points of both sides (points of changed supervoxels) are put on
+   one ``voxel_size`` grid (10 cm, as the paper) and split into 26-connected components.
+2. **Link.** Two components are one object when a dominant transform T carries at least
+   half of one's reference-side points onto the other's changed rescan-side points (an
+   object moved further than its own size gives two components). Components left with a
+   single side are paired by shape too: a "removed" and an "added" component of similar
+   size are one moved object when a rigid fit (ICP from a yaw sweep about the vertical
+   axis through their centroids) carries one onto the other.
+3. **Type.** An object with points on only one side (a side holding less than
+   ``side_min_share`` of its points counts as absent) is ``removed`` (reference side
+   only) or ``added`` (rescan side only). An object with both sides is ``moved`` when a
+   rigid transform - the best of the dominant transforms and the yaw-sweep candidates,
+   refined by point-to-point ICP on the object's own points - carries at least
+   ``moved_fitness`` of each side within ``icp_distance`` of the other, and moves some
+   point by at least ``min_motion``; else ``changed`` (non-rigid or unexplained).
+4. **Score** in [0, 1]: for ``moved``, the mean of the two sides' ICP fitness; for the
+   other types, the share of the object's points that the other scan does not explain
+   without motion (no point of the other scan within ``icp_distance``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from .config import ObjectsConfig
+from .io import transform_points
+
+
+@dataclass(frozen=True)
+class ObjectSide:
+    """An object's points on one side: points (N, 3) m, colors (N, 3) in [0, 1] or None,
+    index (N,) indices into that scan's working points."""
+
+    points: np.ndarray
+    colors: np.ndarray | None
+    index: np.ndarray
+
+    def summary(self) -> dict:
+        return {"num_points": int(len(self.points)),
+                "centroid": self.points.mean(axis=0).round(4).tolist(),
+                "bbox_min": self.points.min(axis=0).round(4).tolist(),
+                "bbox_max": self.points.max(axis=0).round(4).tolist()}
+
+
+@dataclass(frozen=True)
+class ChangedObject:
+    """One discovered object. ``transform`` (4, 4) carries reference-side points onto the
+    rescan-side position (moved objects only, else None)."""
+
+    id: int
+    change: str
+    score: float
+    transform: np.ndarray | None
+    reference: ObjectSide | None
+    rescan: ObjectSide | None
+
+
+def voxel_components(points: np.ndarray, voxel: float) -> np.ndarray:
+    """(N,) component id of each (N, 3) point: 26-connected components of occupied voxels."""
+    if len(points) == 0:
+        return np.zeros(0, dtype=np.int64)
+    key = np.floor(points / voxel).astype(np.int64)
+    key -= key.min(axis=0)
+    dims = key.max(axis=0) + 3
+    flat = (key[:, 0] + 1) * dims[1] * dims[2] + (key[:, 1] + 1) * dims[2] + (key[:, 2] + 1)
+    uniq, inv = np.unique(flat, return_inverse=True)
+    rows, cols = [], []
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            for dz in (-1, 0, 1):
+                off = dx * dims[1] * dims[2] + dy * dims[2] + dz
+                if off <= 0:
+                    continue
+                nb = uniq + off
+                pos = np.searchsorted(uniq, nb)
+                pos = np.minimum(pos, len(uniq) - 1)
+                hit = uniq[pos] == nb
+                rows.append(np.flatnonzero(hit))
+                cols.append(pos[hit])
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    graph = coo_matrix((np.ones(len(r)), (r, c)), shape=(len(uniq), len(uniq)))
+    _, comp = connected_components(graph, directed=False)
+    return comp[inv.ravel()]
+
+
+def _share_within(src: np.ndarray, tree: cKDTree, d: float) -> float:
+    if len(src) == 0:
+        return 0.0
+    dist, _ = tree.query(src, distance_upper_bound=d)
+    return float(np.isfinite(dist).mean())
+
+
+def _icp(src: np.ndarray, dst: np.ndarray, init: np.ndarray, dist: float, iters: int) -> np.ndarray:
+    a = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src))
+    b = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(dst))
+    est = o3d.pipelines.registration.TransformationEstimationPointToPoint()
+    crit = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iters)
+    # coarse-to-fine: a wide first pass pulls a rough candidate in, the tight one refines
+    t = init
+    for d in (4 * dist, 2 * dist, dist):
+        t = o3d.pipelines.registration.registration_icp(a, b, d, t, est, crit).transformation
+    return np.asarray(t)
+
+
+def yaw_candidates(src: np.ndarray, dst: np.ndarray, steps: int = 12) -> list[np.ndarray]:
+    """Transforms that rotate ``src`` about the vertical through its centroid and move the
+    centroid onto ``dst``'s centroid, at ``steps`` yaw angles."""
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    out = []
+    for k in range(steps):
+        a = 2 * np.pi * k / steps
+        r = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1.0]])
+        m = np.eye(4)
+        m[:3, :3] = r
+        m[:3, 3] = cd - r @ cs
+        out.append(m)
+    return out
+
+
+def fit_rigid(src: np.ndarray, dst: np.ndarray, candidates: list[np.ndarray],
+              config: ObjectsConfig) -> tuple[np.ndarray | None, float]:
+    """Best ICP-refined transform src -> dst from ``candidates``: (matrix, fitness), where
+    fitness = mean of the shares of src carried within icp_distance of dst and vice versa."""
+    if len(src) < 3 or len(dst) < 3 or not candidates:
+        return None, 0.0
+    tree_d, d = cKDTree(dst), config.icp_distance
+    # rank the candidates cheaply, refine the best few
+    rough = sorted(candidates, key=lambda m: -_share_within(transform_points(m, src), tree_d, 3 * d))[:4]
+    best, best_fit = None, -1.0
+    for init in rough:
+        m = _icp(src, dst, init, d, config.icp_iterations)
+        moved = transform_points(m, src)
+        fit = 0.5 * (_share_within(moved, tree_d, d) + _share_within(dst, cKDTree(moved), d))
+        if fit > best_fit:
+            best, best_fit = m, fit
+    return best, best_fit
+
+
+class _UnionFind:
+    def __init__(self, n: int):
+        self.parent = list(range(n))
+
+    def find(self, i: int) -> int:
+        while self.parent[i] != i:
+            self.parent[i] = self.parent[self.parent[i]]
+            i = self.parent[i]
+        return i
+
+    def union(self, i: int, j: int) -> None:
+        self.parent[self.find(i)] = self.find(j)
+
+
+def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_changed: np.ndarray,
+                    res_points: np.ndarray, res_colors: np.ndarray | None, res_changed: np.ndarray,
+                    transforms: list[np.ndarray], config: ObjectsConfig | None = None) -> list[ChangedObject]:
+    """Step 4 (see module docstring).
+
+    ref_points (N_S, 3), ref_changed (N_S,) bool; res_points (N_R, 3), res_changed (N_R,) bool;
+    transforms: 4x4 reference -> rescan. Returns objects ordered by size, ids 0..
+    """
+    config = config or ObjectsConfig()
+    ri, si = np.flatnonzero(ref_changed), np.flatnonzero(res_changed)
+    a_all, b_all = ref_points[ri], res_points[si]
+    comp = voxel_components(np.concatenate([a_all, b_all]), config.voxel_size)
+    if len(comp) == 0:
+        return []
+    comp_a, comp_b = comp[:len(ri)], comp[len(ri):]
+    n_comp = int(comp.max()) + 1
+    uf = _UnionFind(n_comp)
+    d = config.icp_distance
+    tree_b = cKDTree(b_all) if len(b_all) else None
+    tree_a = cKDTree(a_all) if len(a_all) else None
+    for t in transforms:
+        inv = np.linalg.inv(t)
+        for c in range(n_comp):
+            for pts, tree, m, target_comp in ((a_all[comp_a == c], tree_b, t, comp_b),
+                                              (b_all[comp_b == c], tree_a, inv, comp_a)):
+                if tree is None or len(pts) < config.min_points:
+                    continue
+                dist, j = tree.query(transform_points(m, pts), distance_upper_bound=d)
+                ok = np.isfinite(dist)
+                if ok.mean() >= 0.5:
+                    uf.union(c, int(np.bincount(target_comp[j[ok]]).argmax()))
+    groups: dict[int, list[int]] = {}
+    for c in range(n_comp):
+        groups.setdefault(uf.find(c), []).append(c)
+
+    # candidate objects: (reference indices, rescan indices) into the scans
+    cands = []
+    for members in groups.values():
+        ma, mb = np.isin(comp_a, members), np.isin(comp_b, members)
+        ia, ib = ri[ma], si[mb]
+        total = len(ia) + len(ib)
+        if total < config.min_points:
+            continue
+        pts = np.concatenate([ref_points[ia], res_points[ib]])
+        if np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)) < config.min_extent:
+            continue
+        if len(ia) < config.side_min_share * total:
+            ia = ia[:0]
+        if len(ib) < config.side_min_share * total:
+            ib = ib[:0]
+        cands.append([ia, ib])
+    cands = _pair_one_sided(cands, ref_points, res_points, config)
+
+    tree_ref, tree_res = cKDTree(ref_points), cKDTree(res_points)
+    objects = []
+    for ia, ib in sorted(cands, key=lambda c: -(len(c[0]) + len(c[1]))):
+        a, b = ref_points[ia], res_points[ib]
+        change, matrix, score = "changed", None, 0.0
+        if len(ia) and len(ib):
+            cands_t = list(transforms) + yaw_candidates(a, b)
+            m, fit = fit_rigid(a, b, cands_t, config)
+            motion = float(np.linalg.norm(transform_points(m, a) - a, axis=1).max()) if m is not None else 0.0
+            if m is not None and fit >= config.moved_fitness and motion >= config.min_motion:
+                change, matrix, score = "moved", m, fit
+        if change != "moved":
+            if len(ia) and not len(ib):
+                change = "removed"
+            elif len(ib) and not len(ia):
+                change = "added"
+            absent = []
+            if len(ia):
+                absent.append(1 - _share_within(a, tree_res, d))
+            if len(ib):
+                absent.append(1 - _share_within(b, tree_ref, d))
+            score = float(np.mean(absent))
+        side_a = ObjectSide(a, ref_colors[ia] if ref_colors is not None else None, ia) if len(ia) else None
+        side_b = ObjectSide(b, res_colors[ib] if res_colors is not None else None, ib) if len(ib) else None
+        objects.append(ChangedObject(len(objects), change, round(float(np.clip(score, 0, 1)), 4),
+                                     matrix, side_a, side_b))
+    return objects
+
+
+def _pair_one_sided(cands: list, ref_points: np.ndarray, res_points: np.ndarray,
+                    config: ObjectsConfig, max_pairs: int = 400) -> list:
+    """Merge a reference-only and a rescan-only candidate that one rigid motion relates."""
+    removed = [i for i, (ia, ib) in enumerate(cands) if len(ia) and not len(ib)]
+    added = [i for i, (ia, ib) in enumerate(cands) if len(ib) and not len(ia)]
+    if not removed or not added or len(removed) * len(added) > max_pairs:
+        return cands
+    scored = []
+    for i in removed:
+        a = ref_points[cands[i][0]]
+        ea = np.linalg.norm(a.max(axis=0) - a.min(axis=0))
+        for j in added:
+            b = res_points[cands[j][1]]
+            eb = np.linalg.norm(b.max(axis=0) - b.min(axis=0))
+            ratio = len(a) / len(b)
+            if not (0.5 <= ratio <= 2.0 and 0.7 <= ea / max(eb, 1e-6) <= 1.4):
+                continue
+            m, fit = fit_rigid(a, b, yaw_candidates(a, b), config)
+            if m is not None and fit >= config.moved_fitness:
+                scored.append((fit, i, j))
+    used, out_pairs = set(), []
+    for fit, i, j in sorted(scored, reverse=True):
+        if i in used or j in used:
+            continue
+        used.update((i, j))
+        out_pairs.append([cands[i][0], cands[j][1]])
+    return [c for k, c in enumerate(cands) if k not in used] + out_pairs

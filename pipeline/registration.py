@@ -1,0 +1,142 @@
+"""Step 2: dominant rigid transforms from descriptor matches.
+
+1. Nearest neighbours in descriptor space (FAISS, exact L2) from reference to rescan,
+   and back; with ``mutual`` only pairs that are each other's nearest neighbour survive
+   (the released code's check compares an index with itself and never filters).
+2. Static filter: matches whose endpoints are closer than ``static_distance`` (m) are
+   static background and dropped.
+3. Iterative RANSAC: fit a rigid transform (3-point samples, Kabsch), remove its inliers
+   (residual below ``inlier_distance``), repeat. The loop stops when fewer than 3 matches
+   remain, when the best model of a round has fewer than ``min_inliers`` inliers, or after
+   ``max_rounds`` rounds: it always ends.
+4. The ``top_k`` transforms with most inliers are kept.
+
+Transforms map reference coordinates to rescan coordinates (both in the reference frame
+after the optional alignment): ``T @ [p, 1]`` is where a reference point p went.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import faiss
+import numpy as np
+
+from .config import RegistrationConfig
+
+
+@dataclass(frozen=True)
+class RigidTransform:
+    """A 4x4 transform (reference -> rescan) with the RANSAC inliers that support it."""
+
+    matrix: np.ndarray
+    inliers: int
+
+
+def nearest_neighbours(queries: np.ndarray, database: np.ndarray) -> np.ndarray:
+    """(Q,) index of each query's nearest database row (exact L2 on float32, FAISS)."""
+    index = faiss.IndexFlatL2(database.shape[1])
+    index.add(np.ascontiguousarray(database, dtype=np.float32))
+    _, idx = index.search(np.ascontiguousarray(queries, dtype=np.float32), 1)
+    return idx[:, 0].astype(np.int64)
+
+
+def match_descriptors(desc_a: np.ndarray, desc_b: np.ndarray, mutual: bool = True) -> np.ndarray:
+    """(K, 2) pairs (i in a, j in b) of nearest neighbours; with ``mutual``, i is also j's NN."""
+    if len(desc_a) == 0 or len(desc_b) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    ab = nearest_neighbours(desc_a, desc_b)
+    pairs = np.stack([np.arange(len(desc_a)), ab], axis=1)
+    if mutual:
+        ba = nearest_neighbours(desc_b, desc_a)
+        pairs = pairs[ba[ab] == np.arange(len(desc_a))]
+    return pairs
+
+
+def static_filter(points_a: np.ndarray, points_b: np.ndarray, pairs: np.ndarray,
+                  static_distance: float) -> np.ndarray:
+    """Drop pairs whose endpoints lie closer than ``static_distance`` (m)."""
+    if len(pairs) == 0:
+        return pairs
+    d = np.linalg.norm(points_a[pairs[:, 0]] - points_b[pairs[:, 1]], axis=1)
+    return pairs[d >= static_distance]
+
+
+def kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Least-squares rigid transforms mapping src onto dst.
+
+    src, dst : (..., M, 3) corresponding points; returns (..., 4, 4) (det +1 rotations).
+    """
+    cs, cd = src.mean(axis=-2, keepdims=True), dst.mean(axis=-2, keepdims=True)
+    h = np.swapaxes(src - cs, -1, -2) @ (dst - cd)
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(np.swapaxes(vt, -1, -2) @ np.swapaxes(u, -1, -2)))
+    fix = np.ones(h.shape[:-2] + (3,))
+    fix[..., 2] = np.where(d == 0, 1.0, d)
+    r = np.swapaxes(vt, -1, -2) @ (fix[..., :, None] * np.swapaxes(u, -1, -2))
+    t = cd[..., 0, :] - (r @ cs[..., 0, :, None])[..., 0]
+    out = np.zeros(h.shape[:-2] + (4, 4))
+    out[..., :3, :3] = r
+    out[..., :3, 3] = t
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def ransac_rigid(src: np.ndarray, dst: np.ndarray, inlier_distance: float, iterations: int,
+                 rng: np.random.Generator, batch: int = 500) -> tuple[np.ndarray, np.ndarray]:
+    """One RANSAC fit over correspondences src[i] <-> dst[i] ((K, 3) each, K >= 3).
+
+    Returns the 4x4 transform refitted on its inliers and the (K,) inlier mask.
+    """
+    k = len(src)
+    best_count, best_t = -1, np.eye(4)
+    done = 0
+    while done < iterations:
+        m = min(batch, iterations - done, max(1, 3_000_000 // k))
+        done += m
+        samples = np.stack([rng.choice(k, 3, replace=False) for _ in range(m)])
+        ts = kabsch(src[samples], dst[samples])                     # (m, 4, 4)
+        moved = np.einsum("mij,kj->mki", ts[:, :3, :3], src) + ts[:, None, :3, 3]
+        counts = (np.linalg.norm(moved - dst[None], axis=2) < inlier_distance).sum(axis=1)
+        j = int(np.argmax(counts))
+        if counts[j] > best_count:
+            best_count, best_t = int(counts[j]), ts[j]
+    inl = np.linalg.norm(src @ best_t[:3, :3].T + best_t[:3, 3] - dst, axis=1) < inlier_distance
+    if inl.sum() >= 3:
+        refit = kabsch(src[inl], dst[inl])
+        inl2 = np.linalg.norm(src @ refit[:3, :3].T + refit[:3, 3] - dst, axis=1) < inlier_distance
+        if inl2.sum() >= inl.sum():
+            best_t, inl = refit, inl2
+    return best_t, inl
+
+
+def iterative_ransac(src: np.ndarray, dst: np.ndarray,
+                     config: RegistrationConfig | None = None) -> list[RigidTransform]:
+    """Dominant transforms of correspondences src[i] -> dst[i], most inliers first, top-k."""
+    config = config or RegistrationConfig()
+    rng = np.random.default_rng(config.seed)
+    remaining = np.arange(len(src))
+    found: list[RigidTransform] = []
+    for _ in range(config.max_rounds):
+        if len(remaining) < 3:
+            break
+        t, inl = ransac_rigid(src[remaining], dst[remaining], config.inlier_distance,
+                              config.ransac_iterations, rng)
+        if inl.sum() < config.min_inliers:
+            break
+        found.append(RigidTransform(t, int(inl.sum())))
+        remaining = remaining[~inl]
+    found.sort(key=lambda r: -r.inliers)
+    return found[:config.top_k]
+
+
+def dominant_transforms(points_a: np.ndarray, desc_a: np.ndarray, points_b: np.ndarray,
+                        desc_b: np.ndarray, config: RegistrationConfig | None = None
+                        ) -> tuple[list[RigidTransform], dict]:
+    """Step 2 end to end: match, filter, iterative RANSAC. Returns transforms and counts."""
+    config = config or RegistrationConfig()
+    pairs = match_descriptors(desc_a, desc_b, config.mutual)
+    n_matches = len(pairs)
+    pairs = static_filter(points_a, points_b, pairs, config.static_distance)
+    transforms = iterative_ransac(points_a[pairs[:, 0]], points_b[pairs[:, 1]], config) if len(pairs) else []
+    return transforms, {"matches": n_matches, "non_static_matches": int(len(pairs))}
