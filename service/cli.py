@@ -1,4 +1,4 @@
-"""``ocm serve | worker | keys``: ``main(argv)`` with argv starting at the subcommand name.
+"""``ocm serve | worker | keys | db``: ``main(argv)`` with argv starting at the subcommand name.
 
 Called by ``pipeline.cli`` (the ``ocm`` entry point); also runnable as ``python -m service.cli``.
 The worker part is imported only for ``ocm worker``, so ``serve`` and ``keys`` never load
@@ -64,13 +64,34 @@ def _keys(argv: list[str]) -> int:
     return 0
 
 
+def _db(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="ocm db", description="The job store's schema (Alembic).")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    sub.add_parser("upgrade", help="Migrate the database to the newest revision.")
+    sub.add_parser("current", help="Print the database's revision.")
+    args = p.parse_args(argv)
+    from service.db import get_engine, migrate
+    from service.settings import get_settings
+
+    db = get_settings().db_url
+    if args.cmd == "upgrade":
+        migrate(db)
+        print("database at head")
+        return 0
+    from alembic.runtime.migration import MigrationContext
+
+    with get_engine(db).connect() as conn:
+        print(MigrationContext.configure(conn).get_current_revision() or "(empty)")
+    return 0
+
+
 def _worker(argv: list[str]) -> int:
     from worker.cli import main as worker_main  # lazily: this pulls in the pipeline
 
     return worker_main(argv)
 
 
-COMMANDS = {"serve": _serve, "keys": _keys, "worker": _worker}
+COMMANDS = {"serve": _serve, "keys": _keys, "worker": _worker, "db": _db}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -82,9 +82,15 @@ async def submit(request: Request, caller: Annotated[Caller, Depends(current_cal
                      "Same key + same payload returns the same job; same key + other payload: 422."))] = None):
     app = request.app
     settings, storage = app.state.settings, app.state.storage
-    if await run_in_threadpool(jobstore.count_unfinished, settings.db_url, caller.tenant) >= settings.max_queued_per_tenant:
-        raise Problem(429, f"More than {settings.max_queued_per_tenant} unfinished jobs; retry later.",
-                      "too_many_jobs", {"Retry-After": "30"})
+
+    async def check_quota():
+        if await run_in_threadpool(jobstore.count_unfinished, settings.db_url,
+                                   caller.tenant) >= settings.max_queued_per_tenant:
+            raise Problem(429, f"{settings.max_queued_per_tenant} unfinished jobs already; retry later.",
+                          "too_many_jobs", {"Retry-After": "30"})
+
+    if not idempotency_key:  # refuse before the upload (a replay is answered whatever the quota)
+        await check_quota()
     staging = await run_in_threadpool(storage.new_upload_dir)
     committed = False
     try:
@@ -121,6 +127,8 @@ async def submit(request: Request, caller: Annotated[Caller, Depends(current_cal
                     raise Problem(422, "This Idempotency-Key was used with another payload.", "idempotency_mismatch")
                 return _accepted(prior, replayed=True)
 
+        if idempotency_key:
+            await check_quota()
         job_id = new_id()
         inputs = {k: {"file": f"{k}.{v['kind']}", "kind": v["kind"], "size": v["size"], "sha256": v["sha256"]}
                   for k, v in parsed.files.items()}
