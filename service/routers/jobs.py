@@ -181,7 +181,7 @@ def list_jobs(request: Request, caller: Annotated[Caller, Depends(current_caller
               status: Annotated[Literal["queued", "running", "succeeded", "failed", "cancelled"] | None, Query()] = None,
               label: Annotated[str | None, Query(max_length=500)] = None,
               limit: Annotated[int, Query(ge=1, le=100)] = 20,
-              cursor: Annotated[str | None, Query(max_length=500)] = None) -> JobList:
+              cursor: Annotated[str | None, Query(max_length=500, pattern=r"^[A-Za-z0-9_-]+$")] = None) -> JobList:
     cur = None
     if cursor:
         try:
