@@ -59,6 +59,8 @@ def print_objects(result: dict, file=sys.stdout) -> None:
         return
     print(f"{'id':>3}  {'change':<8} {'score':>5}  {'points ref/rescan':>17}  {'centroid (m)':<22} motion", file=file)
     import numpy as np
+
+    from .objects import rotation_angle
     for o in objs:
         side = o["rescan"] or o["reference"]
         c = "(" + ", ".join(f"{v:.2f}" for v in side["centroid"]) + ")"
@@ -66,7 +68,7 @@ def print_objects(result: dict, file=sys.stdout) -> None:
         motion = ""
         if o.get("transform"):
             m = np.asarray(o["transform"])
-            ang = np.degrees(np.arccos(np.clip((np.trace(m[:3, :3]) - 1) / 2, -1, 1)))
+            ang = rotation_angle(m)
             ctr = np.asarray(o["reference"]["centroid"])
             shift = np.linalg.norm(m[:3, :3] @ ctr + m[:3, 3] - ctr)
             motion = f"{shift:.2f} m, {ang:.1f} deg"

@@ -83,9 +83,11 @@ def dedup(points: np.ndarray, voxel: float) -> np.ndarray:
     if len(points) == 0:
         return points.reshape(0, 3)
     key = np.floor(points / voxel).astype(np.int64)
-    _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    out = np.zeros((len(counts), 3))
-    np.add.at(out, inv.ravel(), points)
+    key -= key.min(axis=0)
+    span = key.max(axis=0) + 1
+    flat = (key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2]
+    _, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    out = np.stack([np.bincount(inv, weights=points[:, i], minlength=len(counts)) for i in range(3)], axis=1)
     return out / counts[:, None]
 
 
@@ -129,7 +131,8 @@ def detect_initial_changes(reference: Scan, rescan: Scan, cameras: list[Camera],
     ref_pts, res_pts, changed_px = [], [], 0
     for a, b, cam in zip(d_s, d_r, cameras):
         valid = np.isfinite(a) & np.isfinite(b)
-        changed = valid & (np.abs(a - b) > threshold)
+        diff = np.where(valid, a, 0.0) - np.where(valid, b, 0.0)
+        changed = valid & (np.abs(diff) > threshold)
         changed_px += int(changed.sum())
         ref_nearer = changed & (a < b)
         res_nearer = changed & (b < a)

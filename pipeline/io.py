@@ -144,19 +144,16 @@ def sample_surface(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarr
 def thin_points(points: np.ndarray, colors: np.ndarray | None, voxel: float):
     """Average points (and colours) per voxel of size ``voxel`` (m); (N,3) -> (M,3), M <= N."""
     key = np.floor((points - points.min(axis=0)) / voxel).astype(np.int64)
-    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.ravel()
+    span = key.max(axis=0) + 1
+    flat = (key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2]
+    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
     if len(counts) == len(points):
         return points, colors
-    out = np.zeros((len(counts), 3))
-    np.add.at(out, inverse, points)
-    out /= counts[:, None]
-    out_c = None
-    if colors is not None:
-        out_c = np.zeros((len(counts), 3))
-        np.add.at(out_c, inverse, colors)
-        out_c /= counts[:, None]
-    return out, out_c
+
+    def mean(values):
+        return np.stack([np.bincount(inverse, weights=values[:, i], minlength=len(counts))
+                         for i in range(values.shape[1])], axis=1) / counts[:, None]
+    return mean(points), (mean(colors) if colors is not None else None)
 
 
 def point_spacing(points: np.ndarray, sample: int = 5000, seed: int = 0) -> float:

@@ -7,14 +7,16 @@
    object moved further than its own size gives two components). Components left with a
    single side are paired by shape too: a "removed" and an "added" component of similar
    size are one moved object when a rigid fit (ICP from a yaw sweep about the vertical
-   axis through their centroids) carries one onto the other.
+   axis through their centroids) carries one onto the other, and their mean colours
+   agree when both scans have colour.
 3. **Type.** An object with points on only one side (a side holding less than
    ``side_min_share`` of its points counts as absent) is ``removed`` (reference side
    only) or ``added`` (rescan side only). An object with both sides is ``moved`` when a
    rigid transform - the best of the dominant transforms and the yaw-sweep candidates,
    refined by point-to-point ICP on the object's own points - carries at least
    ``moved_fitness`` of each side within ``icp_distance`` of the other, and moves some
-   point by at least ``min_motion``; else ``changed`` (non-rigid or unexplained).
+   point by at least ``min_motion``; else ``changed`` (non-rigid or unexplained). When
+   several fits are equally good (a symmetric object), the smallest rotation is taken.
 4. **Score** in [0, 1]: for ``moved``, the mean of the two sides' ICP fitness; for the
    other types, the share of the object's points that the other scan does not explain
    without motion (no point of the other scan within ``icp_distance``).
@@ -133,15 +135,31 @@ def fit_rigid(src: np.ndarray, dst: np.ndarray, candidates: list[np.ndarray],
         return None, 0.0
     tree_d, d = cKDTree(dst), config.icp_distance
     # rank the candidates cheaply, refine the best few
-    rough = sorted(candidates, key=lambda m: -_share_within(transform_points(m, src), tree_d, 3 * d))[:4]
-    best, best_fit = None, -1.0
-    for init in rough:
+    shares = [_share_within(transform_points(m, src), tree_d, 3 * d) for m in candidates]
+    order = np.argsort(shares)[::-1]
+    rough = [candidates[i] for i in order[:8] if shares[i] >= 0.7 * shares[order[0]]]
+    fits = []
+
+    def refine(init):
         m = _icp(src, dst, init, d, config.icp_iterations)
         moved = transform_points(m, src)
-        fit = 0.5 * (_share_within(moved, tree_d, d) + _share_within(dst, cKDTree(moved), d))
-        if fit > best_fit:
-            best, best_fit = m, fit
-    return best, best_fit
+        fits.append((0.5 * (_share_within(moved, tree_d, d) + _share_within(dst, cKDTree(moved), d)), m))
+
+    for init in rough:
+        refine(init)
+    best = max(fits, key=lambda x: x[0])[1]
+    for turn in yaw_candidates(src, src, 4)[1:]:   # the best fit after a quarter / half turn of src
+        refine(best @ turn)
+    best_fit = max(f for f, _ in fits)
+    # a symmetric object fits several ways equally well: take the smallest rotation
+    near = [(rotation_angle(m), -f, i) for i, (f, m) in enumerate(fits) if f >= best_fit - 0.03]
+    f, m = fits[min(near)[2]]
+    return m, f
+
+
+def rotation_angle(m: np.ndarray) -> float:
+    """Rotation angle (degrees) of a 4x4 rigid transform."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(m[:3, :3]) - 1) / 2, -1, 1))))
 
 
 class _UnionFind:
@@ -209,7 +227,7 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
         if len(ib) < config.side_min_share * total:
             ib = ib[:0]
         cands.append([ia, ib])
-    cands = _pair_one_sided(cands, ref_points, res_points, config)
+    cands = _pair_one_sided(cands, ref_points, res_points, ref_colors, res_colors, config)
 
     tree_ref, tree_res = cKDTree(ref_points), cKDTree(res_points)
     objects = []
@@ -241,8 +259,10 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
 
 
 def _pair_one_sided(cands: list, ref_points: np.ndarray, res_points: np.ndarray,
-                    config: ObjectsConfig, max_pairs: int = 400) -> list:
-    """Merge a reference-only and a rescan-only candidate that one rigid motion relates."""
+                    ref_colors: np.ndarray | None, res_colors: np.ndarray | None,
+                    config: ObjectsConfig, max_pairs: int = 400, max_color_difference: float = 0.12) -> list:
+    """Merge a reference-only and a rescan-only candidate that one rigid motion relates
+    (similar size, similar mean colour when both scans have colour, and a rigid fit)."""
     removed = [i for i, (ia, ib) in enumerate(cands) if len(ia) and not len(ib)]
     added = [i for i, (ia, ib) in enumerate(cands) if len(ib) and not len(ia)]
     if not removed or not added or len(removed) * len(added) > max_pairs:
@@ -257,6 +277,10 @@ def _pair_one_sided(cands: list, ref_points: np.ndarray, res_points: np.ndarray,
             ratio = len(a) / len(b)
             if not (0.5 <= ratio <= 2.0 and 0.7 <= ea / max(eb, 1e-6) <= 1.4):
                 continue
+            if ref_colors is not None and res_colors is not None:
+                ca, cb = ref_colors[cands[i][0]].mean(axis=0), res_colors[cands[j][1]].mean(axis=0)
+                if np.abs(ca - cb).max() > max_color_difference:
+                    continue
             m, fit = fit_rigid(a, b, yaw_candidates(a, b), config)
             if m is not None and fit >= config.moved_fitness:
                 scored.append((fit, i, j))

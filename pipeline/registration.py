@@ -86,21 +86,35 @@ def ransac_rigid(src: np.ndarray, dst: np.ndarray, inlier_distance: float, itera
                  rng: np.random.Generator, batch: int = 500) -> tuple[np.ndarray, np.ndarray]:
     """One RANSAC fit over correspondences src[i] <-> dst[i] ((K, 3) each, K >= 3).
 
+    At most ``iterations`` hypotheses, fewer once the best inlier ratio w makes
+    log(0.001) / log(1 - w^3) samples enough.
+
     Returns the 4x4 transform refitted on its inliers and the (K,) inlier mask.
     """
     k = len(src)
     best_count, best_t = -1, np.eye(4)
-    done = 0
-    while done < iterations:
+    done, needed = 0, iterations
+    src32, dst32, d2 = src.astype(np.float32), dst.astype(np.float32), np.float32(inlier_distance ** 2)
+    while done < min(iterations, needed):
         m = min(batch, iterations - done, max(1, 3_000_000 // k))
         done += m
         samples = np.stack([rng.choice(k, 3, replace=False) for _ in range(m)])
         ts = kabsch(src[samples], dst[samples])                     # (m, 4, 4)
-        moved = np.einsum("mij,kj->mki", ts[:, :3, :3], src) + ts[:, None, :3, 3]
-        counts = (np.linalg.norm(moved - dst[None], axis=2) < inlier_distance).sum(axis=1)
+        # one GEMM for all hypotheses: resid[k, i] = R_i src_k + t_i - dst_k
+        rot = ts[:, :3, :3].transpose(2, 0, 1).reshape(3, 3 * m).astype(np.float32)
+        resid = (src32 @ rot).reshape(k, m, 3)
+        resid += ts[None, :, :3, 3].astype(np.float32)
+        resid -= dst32[:, None, :]
+        counts = (np.einsum("kmi,kmi->km", resid, resid) < d2).sum(axis=0)
         j = int(np.argmax(counts))
         if counts[j] > best_count:
             best_count, best_t = int(counts[j]), ts[j]
+            # adaptive stop: enough samples for one all-inlier triple with probability 0.999
+            w = best_count / k
+            if w >= 1.0:
+                needed = 0
+            elif w > 0:
+                needed = int(np.ceil(np.log(1e-3) / np.log1p(-w ** 3)))
     inl = np.linalg.norm(src @ best_t[:3, :3].T + best_t[:3, 3] - dst, axis=1) < inlier_distance
     if inl.sum() >= 3:
         refit = kabsch(src[inl], dst[inl])
