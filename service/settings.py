@@ -29,6 +29,8 @@ class Settings(BaseSettings):
     soft_time_limit_s: int = Field(3300, gt=0, description="A job still running after this fails with error.code 'timeout'.")
     time_limit_s: int = Field(3600, gt=0, description="Hard limit: the worker process is killed.")
     visibility_timeout_s: int = Field(4000, gt=0, description="Redis visibility timeout; must exceed time_limit_s.")
+    restore_interval_s: int = Field(10, ge=1, description="How often a worker looks for unacknowledged jobs of lost "
+                                    "workers (older than the visibility timeout) to hand out again.")
     progress_interval_s: float = Field(0.5, ge=0, description="Progress is written to the database at most this often.")
     max_tasks_per_child: int = Field(50, ge=1)
     max_memory_per_child_kb: int = Field(8_000_000, ge=1024, description="A pool child above this is replaced after its task.")

@@ -60,8 +60,10 @@ class Proc:
         return self.p.poll() is None
 
     def group_pids(self) -> list[int]:
-        out = subprocess.run(["ps", "-eo", "pid=,pgid="], capture_output=True, text=True).stdout
-        return [int(a) for a, b in (ln.split() for ln in out.splitlines() if ln.strip()) if int(b) == self.pgid]
+        self.p.poll()  # reap our own child if it died
+        out = subprocess.run(["ps", "-eo", "pid=,pgid=,stat="], capture_output=True, text=True).stdout
+        rows = (ln.split() for ln in out.splitlines() if ln.strip())
+        return [int(a) for a, b, st in rows if int(b) == self.pgid and not st.startswith("Z")]
 
     def children(self) -> list[int]:
         out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(self.p.pid)], capture_output=True, text=True).stdout
