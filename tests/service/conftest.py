@@ -3,11 +3,14 @@ PostgreSQL at 127.0.0.1:5432 (override with OCM_TEST_REDIS_URL / OCM_TEST_POSTGR
 
 from __future__ import annotations
 
+import json
+import subprocess
 import uuid
+from pathlib import Path
 
 import pytest
 
-from svc_harness import PG_ADMIN_URL, REDIS_URL, SYNTH, Deployment
+from svc_harness import FAST_CONFIG, PG_ADMIN_URL, PY, REDIS_URL, ROOT, SYNTH, Deployment
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -77,3 +80,16 @@ def pair(tmp_path_factory) -> dict:
     out = tmp_path_factory.mktemp("pair")
     paths = write_pair(make_pair(1, SynthConfig(**SYNTH)), out)
     return {k: str(paths[k]) for k in ("reference", "rescan", "poses")} | {"dir": str(out)}
+
+
+@pytest.fixture(scope="session")
+def cli_result(pair, tmp_path_factory) -> Path:
+    """What `ocm detect` writes for the pair with the tests' config (the expected result of a job)."""
+    out = tmp_path_factory.mktemp("cli") / "out"
+    cfg = out.parent / "config.json"
+    cfg.write_text(json.dumps(FAST_CONFIG))
+    r = subprocess.run([PY, "-m", "pipeline.cli", "detect", pair["reference"], pair["rescan"], "--poses", pair["poses"],
+                        "--config", str(cfg), "--out", str(out), "--quiet"], cwd=ROOT, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    return out

@@ -7,14 +7,13 @@ from __future__ import annotations
 
 import io
 import json
-import subprocess
 import time
 import zipfile
 from pathlib import Path
 
 import pytest
 
-from svc_harness import FAST_CONFIG, PY, ROOT, WebhookReceiver, comparable, submit, wait_final, wait_for
+from svc_harness import WebhookReceiver, comparable, submit, wait_final, wait_for
 
 SECRET = "whsec_" + "MfKQ9r8GKYqrTwjUPD8ILPZIo2LaLaSw"
 
@@ -32,19 +31,6 @@ def svc(deployment_factory):
 def client(svc):
     with svc.client(svc.key) as c:
         yield c
-
-
-@pytest.fixture(scope="module")
-def cli_result(pair, tmp_path_factory) -> Path:
-    """What `ocm detect` writes for the same inputs and config."""
-    out = tmp_path_factory.mktemp("cli") / "out"
-    cfg = out.parent / "config.json"
-    cfg.write_text(json.dumps(FAST_CONFIG))
-    r = subprocess.run([PY, "-m", "pipeline.cli", "detect", pair["reference"], pair["rescan"], "--poses", pair["poses"],
-                        "--config", str(cfg), "--out", str(out), "--quiet"], cwd=ROOT, capture_output=True, text=True,
-                       timeout=300)
-    assert r.returncode == 0, r.stderr
-    return out
 
 
 def sse_events(client, job_id: str, timeout: float = 180) -> list[dict]:
