@@ -145,6 +145,8 @@ class ObjectsConfig(_Strict):
     min_points: int = Field(30, ge=1, description="Components with fewer points are dropped.")
     min_extent: float = Field(0.06, ge=0, description="Components whose bounding box diagonal is "
                               "shorter than this (m) are dropped.")
+    min_thickness: float = Field(0.03, ge=0, description="Objects thinner than this (m) along their "
+                                 "flattest direction are flat patches (holes in one scan), dropped.")
     icp_distance: float = Field(0.05, gt=0, description="ICP max correspondence distance (m).")
     icp_iterations: int = Field(50, ge=1)
     moved_fitness: float = Field(

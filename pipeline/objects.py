@@ -17,7 +17,14 @@
    ``moved_fitness`` of each side within ``icp_distance`` of the other, and moves some
    point by at least ``min_motion``; else ``changed`` (non-rigid or unexplained). When
    several fits are equally good (a symmetric object), the smallest rotation is taken.
-4. **Score** in [0, 1]: for ``moved``, the mean of the two sides' ICP fitness; for the
+   Points of a moved object that its motion does not explain (farther than twice
+   ``icp_distance`` from the other side's changed points once moved) leave it: those the other scan explains
+   without motion are static surroundings, the others are split off into objects of their
+   own (a moved object touching an added one gives two objects).
+4. **Filter.** Objects with fewer than ``min_points`` points, a bounding-box diagonal under
+   ``min_extent``, or thinner than ``min_thickness`` (a flat patch: a hole in one scan
+   that the other scan fills) are dropped.
+5. **Score** in [0, 1]: for ``moved``, the mean of the two sides' ICP fitness; for the
    other types, the share of the object's points that the other scan does not explain
    without motion (no point of the other scan within ``icp_distance``).
 """
@@ -219,9 +226,6 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
         total = len(ia) + len(ib)
         if total < config.min_points:
             continue
-        pts = np.concatenate([ref_points[ia], res_points[ib]])
-        if np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)) < config.min_extent:
-            continue
         if len(ia) < config.side_min_share * total:
             ia = ia[:0]
         if len(ib) < config.side_min_share * total:
@@ -231,7 +235,11 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
 
     tree_ref, tree_res = cKDTree(ref_points), cKDTree(res_points)
     objects = []
-    for ia, ib in sorted(cands, key=lambda c: -(len(c[0]) + len(c[1]))):
+    queue = sorted(cands, key=lambda c: -(len(c[0]) + len(c[1])))
+    while queue:
+        ia, ib = queue.pop(0)
+        if not _substantial(ref_points[ia], res_points[ib], config):
+            continue
         a, b = ref_points[ia], res_points[ib]
         change, matrix, score = "changed", None, 0.0
         if len(ia) and len(ib):
@@ -240,6 +248,25 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
             motion = float(np.linalg.norm(transform_points(m, a) - a, axis=1).max()) if m is not None else 0.0
             if m is not None and fit >= config.moved_fitness and motion >= config.min_motion:
                 change, matrix, score = "moved", m, fit
+                # points the motion explains stay; points explained only without motion are
+                # static surroundings and leave; the rest belong to something else (a touching object)
+                keep_a = tree_b.query(transform_points(m, a), distance_upper_bound=2 * d)[0] < np.inf
+                keep_b = tree_a.query(transform_points(np.linalg.inv(m), b), distance_upper_bound=2 * d)[0] < np.inf
+                static_a = ~keep_a & (tree_res.query(a, distance_upper_bound=d)[0] < np.inf)
+                static_b = ~keep_b & (tree_ref.query(b, distance_upper_bound=d)[0] < np.inf)
+                for rest, side in ((ia[~keep_a & ~static_a], 0), (ib[~keep_b & ~static_b], 1)):
+                    pts = (ref_points if side == 0 else res_points)[rest]
+                    if len(rest) < config.min_points:
+                        continue
+                    comp = voxel_components(pts, config.voxel_size)
+                    for c in np.unique(comp):
+                        part = rest[comp == c]
+                        if len(part) >= config.min_points:
+                            queue.append([part, ib[:0]] if side == 0 else [ia[:0], part])
+                ia, ib = ia[keep_a], ib[keep_b]
+                a, b = ref_points[ia], res_points[ib]
+                moved = transform_points(m, a)
+                score = 0.5 * (_share_within(moved, cKDTree(b), d) + _share_within(b, cKDTree(moved), d))
         if change != "moved":
             if len(ia) and not len(ib):
                 change = "removed"
@@ -256,6 +283,19 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
         objects.append(ChangedObject(len(objects), change, round(float(np.clip(score, 0, 1)), 4),
                                      matrix, side_a, side_b))
     return objects
+
+
+def _substantial(a: np.ndarray, b: np.ndarray, config: ObjectsConfig) -> bool:
+    """Enough points, a large enough extent, and not a flat patch (a hole filled in one scan)."""
+    pts = np.concatenate([a, b])
+    if len(pts) < config.min_points:
+        return False
+    if np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)) < config.min_extent:
+        return False
+    centred = pts - pts.mean(axis=0)
+    axis = np.linalg.svd(centred[:: max(1, len(pts) // 5000)], full_matrices=False)[2][-1]
+    lo, hi = np.percentile(centred @ axis, [2, 98])
+    return bool(hi - lo >= config.min_thickness)
 
 
 def _pair_one_sided(cands: list, ref_points: np.ndarray, res_points: np.ndarray,

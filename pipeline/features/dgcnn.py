@@ -462,7 +462,7 @@ class DGCNNDescriptor:
         rng = np.random.default_rng(self.seed)
         items = []
         blocks = make_blocks(xyz - xyz.min(axis=0), self.block_size, self.stride)
-        kept = [b for b in blocks if b.size >= self.min_block_points]
+        kept = [b for b in blocks if b.size >= max(self.min_block_points, self.k)]
         if not kept:                                      # a tiny scan: one block of everything
             kept = [np.arange(len(xyz))]
         for b in kept:
