@@ -271,3 +271,40 @@ def test_retention_cleanup_removes_old_files_and_stale_uploads(svc, alice, pair)
     assert fresh.exists()  # an upload in flight is left alone
     fresh.rmdir()
     assert alice.get(f"/v1/jobs/{jid}").json()["status"] == "cancelled"  # the record stays
+
+
+def test_reaper_requeues_a_job_whose_worker_vanished(svc, alice, pair):
+    """A job 'running' for longer than the hard time limit has lost its worker: cleanup re-queues it."""
+    from datetime import timedelta
+
+    import redis
+    from sqlalchemy import update
+
+    from service.db import Job, session_scope, utcnow
+    from service.maintenance import cleanup
+    from svc_harness import REDIS_URL
+
+    jid = submit(alice, pair).json()["id"]
+    settings = svc.settings()
+    with session_scope(settings.db_url) as s:
+        s.execute(update(Job).where(Job.id == jid).values(
+            status="running", attempts=1, attempt_started_at=utcnow() - timedelta(seconds=settings.time_limit_s + 120)))
+    r = redis.Redis.from_url(REDIS_URL)
+    depth = r.llen(svc.queue)
+    assert cleanup(settings)["requeued"] == 1
+    job = alice.get(f"/v1/jobs/{jid}").json()
+    assert job["status"] == "queued" and job["attempts"] == 1
+    assert r.llen(svc.queue) == depth + 1  # handed to the workers again
+    alice.post(f"/v1/jobs/{jid}/cancel")
+
+
+def test_service_never_imports_open3d_or_torch(svc):
+    import subprocess
+
+    from svc_harness import PY, ROOT
+
+    code = ("import sys; from service.app import create_app; from service.cli import main; import service.maintenance;"
+            "bad = [m for m in ('open3d', 'torch', 'pipeline.pipeline', 'worker.tasks') if m in sys.modules];"
+            "print(bad); sys.exit(1 if bad else 0)")
+    r = subprocess.run([PY, "-c", code], cwd=ROOT, capture_output=True, text=True, env=svc.env, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
