@@ -11,7 +11,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--concurrency", "-c", type=int, default=1, help="Jobs run at once (pool processes).")
     p.add_argument("--loglevel", "-l", default="INFO")
     p.add_argument("--beat", action="store_true", help="Also run the periodic cleanup scheduler (run one per deployment).")
-    p.add_argument("--hostname", "-n", default=None, help="Worker name (default ocm@<host>-<pid>).")
+    p.add_argument("--hostname", "-n", default=None, help="Worker name (default ocm@<host>; give each worker on one host its own).")
     p.add_argument("--pool", default="prefork", choices=["prefork", "solo", "threads"])
     args = p.parse_args(argv)
 
@@ -21,7 +21,7 @@ def main(argv: list[str]) -> int:
     s = get_settings()
     import os
 
-    name = args.hostname or f"ocm@{socket.gethostname()}-{os.getpid()}"
+    name = args.hostname or f"ocm@{socket.gethostname()}"
     wargs = ["worker", f"--concurrency={args.concurrency}", f"--loglevel={args.loglevel}", f"--pool={args.pool}",
              "-Q", f"{s.queue},{s.queue}.webhooks", "-n", name, "--without-gossip", "--without-mingle"]
     if args.beat:
