@@ -111,8 +111,9 @@ class Deployment:
         self.data_dir = tmp / "data"
         self.queue = f"ocm-test-{uuid.uuid4().hex[:10]}"
         self.db_url = db_url
-        self.env = {**os.environ, "OCM_DATA_DIR": str(self.data_dir), "OCM_DATABASE_URL": db_url,
-                    "OCM_BROKER_URL": REDIS_URL, "OCM_QUEUE": self.queue, "OCM_AUTH": "on",
+        inherited = {k: v for k, v in os.environ.items() if not k.startswith("OCM_")}  # auth: the default (on)
+        self.env = {**inherited, "OCM_DATA_DIR": str(self.data_dir), "OCM_DATABASE_URL": db_url,
+                    "OCM_BROKER_URL": REDIS_URL, "OCM_QUEUE": self.queue,
                     "OCM_LOG_JSON": "true", "OCM_PROGRESS_INTERVAL_S": "0.2", "OCM_SSE_POLL_S": "0.2",
                     "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
         self.env.update({k: str(v) for k, v in env.items()})

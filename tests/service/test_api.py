@@ -308,3 +308,18 @@ def test_service_never_imports_open3d_or_torch(svc):
             "print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([PY, "-c", code], cwd=ROOT, capture_output=True, text=True, env=svc.env, timeout=60)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_auth_off_only_when_the_operator_says_so(tmp_path, svc, pair):
+    d = Deployment(tmp_path, svc.db_url, OCM_AUTH="off")
+    try:
+        d.start_api()
+        with d.client(None) as c:
+            r = submit(c, pair, label="dev")
+            assert r.status_code == 202
+            assert c.get(f"/v1/jobs/{r.json()['id']}").json()["label"] == "dev"
+            c.post(f"/v1/jobs/{r.json()['id']}/cancel")
+    finally:
+        d.stop()
+    with svc.client(None) as c:  # the default deployment (no OCM_AUTH) refuses
+        assert_problem(c.get("/v1/jobs"), 401)
