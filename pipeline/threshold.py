@@ -35,7 +35,9 @@ def _split_moments(n: np.ndarray, x: np.ndarray):
     c0 = np.cumsum(n)[:-1]
     s0 = np.cumsum(n * x)[:-1]
     q0 = np.cumsum(n * x * x)[:-1]
-    c1, s1, q1 = n.sum() - c0, (n * x).sum() - s0, (n * x * x).sum() - q0
+    # upper-class sums accumulated from the top (not total - lower): an empty upper class then
+    # has exactly zero sums, where round-off made s1 / w1 huge and Otsu pick the empty split
+    c1, s1, q1 = (np.cumsum(a[::-1])[::-1][1:] for a in (n, n * x, n * x * x))
     w0, w1 = np.maximum(c0, _TINY), np.maximum(c1, _TINY)
     d0 = np.maximum(q0 - s0 * s0 / w0, 0.0)  # sum of n (x - mu0)^2 over the lower class
     d1 = np.maximum(q1 - s1 * s1 / w1, 0.0)

@@ -149,10 +149,11 @@ def load_3rscan_sequence(folder: str | Path) -> list[Camera]:
     try:
         k = [float(x) for x in info["m_calibrationColorIntrinsic"].split()]
         w, h = int(info["m_colorWidth"]), int(info["m_colorHeight"])
-    except (KeyError, ValueError):
+        fx, cx, fy, cy = k[0], k[2], k[5], k[6]
+    except (KeyError, ValueError, IndexError):
         raise InputError(f"poses: {info_path} lacks m_calibrationColorIntrinsic / m_colorWidth / m_colorHeight",
                          "bad_poses") from None
-    fx, cx, fy, cy = k[0], k[2], k[5], k[6]
+    intr = _intrinsics(dict(width=w, height=h, fx=fx, fy=fy, cx=cx, cy=cy), info_path.name)
     files = sorted(seq.glob("frame-*.pose.txt"), key=lambda p: int(re.findall(r"\d+", p.name)[0]))
     if not files:
         raise InputError(f"poses: no frame-*.pose.txt in {seq}", "bad_poses")
@@ -162,7 +163,7 @@ def load_3rscan_sequence(folder: str | Path) -> list[Camera]:
             m = np.loadtxt(f, dtype=np.float64).reshape(4, 4)
         except ValueError:
             raise InputError(f"poses: {f.name} is not 16 numbers", "bad_poses") from None
-        cams.append(Camera(w, h, fx, fy, cx, cy, _pose_matrix(m, f.name)))
+        cams.append(Camera(camera_to_world=_pose_matrix(m, f.name), **intr))
     return cams
 
 
