@@ -106,7 +106,8 @@ def main(argv: list[str] | None = None) -> int:
         "points": int(len(pts)), "dim": int(feat.shape[1]), "layer": args.layer, "stride": args.stride,
         "device": device.type, "device_name": dev_name, "torch_threads": threads,
         "cpu_count": os.cpu_count(), "torch": torch.__version__, "source": source, "weights": weights_note,
-        "runs": [round(t, 3) for t in times], "cpu_seconds": round(cpu, 3), "load_average_1min": load,
+        "runs": [round(t, 3) for t in times], "cpu_seconds": round(cpu, 3),
+        "cpu_seconds_per_100k_points": round(cpu * 100_000 / len(pts), 3), "load_average_1min": load,
     }))
     return 0
 

@@ -461,7 +461,10 @@ class DGCNNDescriptor:
     def _work_items(self, xyz: np.ndarray) -> list[np.ndarray]:
         rng = np.random.default_rng(self.seed)
         items = []
-        blocks = make_blocks(xyz - xyz.min(axis=0), self.block_size, self.stride)
+        # the grid starts at the frame's origin (so two scans in one frame share blocks),
+        # moved down by whole strides where points lie below it
+        shift = np.floor(np.minimum(xyz.min(axis=0), 0.0) / self.stride) * self.stride
+        blocks = make_blocks(xyz - shift, self.block_size, self.stride)
         kept = [b for b in blocks if b.size >= max(self.min_block_points, self.k)]
         if not kept:                                      # a tiny scan: one block of everything
             kept = [np.arange(len(xyz))]
