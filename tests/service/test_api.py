@@ -191,7 +191,8 @@ def test_list_filters_and_cursor(alice, pair):
     assert seen == ids[::-1]  # newest first, every job once
     cancelled = alice.get("/v1/jobs", params={"label": label, "status": "cancelled"}).json()["items"]
     assert [j["id"] for j in cancelled] == [ids[0]]
-    assert_problem(alice.get("/v1/jobs", params={"cursor": "!!!"}), 400, "bad_cursor")
+    assert_problem(alice.get("/v1/jobs", params={"cursor": "AAAA"}), 400, "bad_cursor")  # well-formed, not ours
+    assert_problem(alice.get("/v1/jobs", params={"cursor": "!!!"}), 422)
     assert_problem(alice.get("/v1/jobs", params={"status": "exploded"}), 422)
     assert_problem(alice.get("/v1/jobs", params={"limit": 0}), 422)
 
