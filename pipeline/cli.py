@@ -3,6 +3,7 @@
     ocm detect REFERENCE RESCAN [--poses P] [--rescan-to-reference T] [--config FILE] --out DIR
     ocm config                      print the default configuration as JSON
     ocm synth --out DIR --seed N    write a synthetic scan pair with ground truth
+    ocm eval RESULT_DIR TRUTH_DIR   score a result against ground truth
     ocm serve | worker | keys ...   the service (see docs/SERVICE.md)
 
 Exit codes: 0 done, 2 bad input (one line naming the problem), 1 internal error.
@@ -129,6 +130,28 @@ def _cmd_synth(args) -> int:
     return 0
 
 
+def _cmd_eval(args) -> int:
+    from .metrics import score_objects
+    for d in (args.result_dir, args.truth_dir):
+        if not (Path(d) / "result.json").is_file():
+            raise InputError(f"eval: no result.json in {d}", "missing_file")
+    scores = score_objects(args.result_dir, args.truth_dir, voxel=args.voxel)
+    rows = [{"id": s.id, "change": s.change, "predicted": s.predicted_change, "iou": round(s.iou, 3),
+             "iou_reference": s.iou_reference, "iou_rescan": s.iou_rescan,
+             "translation_error_m": s.translation_error, "rotation_error_deg": s.rotation_error} for s in scores]
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    print(f"{'gt':>3}  {'change':<8} {'found as':<9} {'IoU':>5}  transform error")
+    for r in rows:
+        te = (f"{r['translation_error_m'] * 100:.1f} cm, {r['rotation_error_deg']:.1f} deg"
+              if r["translation_error_m"] is not None else "")
+        print(f"{r['id']:>3}  {r['change']:<8} {str(r['predicted']):<9} {r['iou']:>5.2f}  {te}")
+    found = sum(r["iou"] > 0.5 for r in rows)
+    print(f"{found}/{len(rows)} ground-truth objects found with IoU > 0.5")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ocm", description="3D change detection: which objects moved, "
                                 "were added or removed between two scans (Objects Can Move, ECCV 2022).")
@@ -153,6 +176,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--point-cloud", action="store_true", help="point clouds instead of meshes")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=_cmd_synth)
+    e = sub.add_parser("eval", help="score a result folder against a ground-truth folder")
+    e.add_argument("result_dir")
+    e.add_argument("truth_dir")
+    e.add_argument("--voxel", type=float, default=0.1, help="IoU voxel size (m)")
+    e.add_argument("--json", action="store_true")
+    e.set_defaults(func=_cmd_eval)
     for name in SERVICE_COMMANDS:
         sub.add_parser(name, help=f"service: `ocm {name} --help`", add_help=False)
     return p

@@ -76,7 +76,10 @@ class SupervoxelConfig(_Strict):
 
     voxel_resolution: float | Literal["auto"] = Field(
         "auto", description="Voxel size (m). Released code: 0.008, which leaves supervoxels without "
-        "neighbours on 1-2 cm data; 'auto' = max(0.008, 1.0 x sample_spacing) (ours).")
+        "neighbours on 1-2 cm data; 'auto' = max(0.008, auto_voxel_factor x point spacing) (ours).")
+    auto_voxel_factor: float = Field(
+        1.5, gt=0, description="With voxel_resolution='auto': voxel = this x the scan's point spacing; "
+        "at 1.0 about a third of the voxels on randomly sampled surfaces are empty and the graph frays.")
     seed_resolution: float = Field(0.1, gt=0, description="Seed grid spacing (m). Released code: 0.1.")
     color_importance: float = Field(0.2, ge=0, description="Released code: 0.2.")
     spatial_importance: float = Field(0.4, ge=0, description="Released code: 0.4.")
@@ -142,8 +145,10 @@ class ObjectsConfig(_Strict):
     """Step 4: fusion, connected components, change type, transforms (``pipeline/objects.py``)."""
 
     voxel_size: float = Field(0.1, gt=0, description="Connected-component voxel grid (m), paper: 0.1.")
-    min_points: int = Field(30, ge=1, description="Components with fewer points are dropped.")
-    min_extent: float = Field(0.06, ge=0, description="Components whose bounding box diagonal is "
+    min_points: int = Field(50, ge=1, description="Components with fewer points are dropped.")
+    overlap_link: float = Field(0.2, gt=0, le=1, description="A reference and a rescan component sharing "
+                                "at least this share of the smaller one's voxels are one object.")
+    min_extent: float = Field(0.1, ge=0, description="Components whose bounding box diagonal is "
                               "shorter than this (m) are dropped.")
     min_thickness: float = Field(0.03, ge=0, description="Objects thinner than this (m) along their "
                                  "flattest direction are flat patches (holes in one scan), dropped.")
@@ -152,6 +157,10 @@ class ObjectsConfig(_Strict):
     moved_fitness: float = Field(
         0.6, gt=0, le=1, description="A two-sided object is 'moved' when a rigid transform carries at "
         "least this share of each side onto the other; else 'changed'.")
+    absent_distance: float = Field(0.04, gt=0, description="A point with no point of the other scan within "
+                                   "this (m) is absent there.")
+    min_absent: float = Field(0.25, ge=0, le=1, description="Objects whose absent share is below this are "
+                              "explained without change and dropped.")
     min_motion: float = Field(0.03, ge=0, description="A transform moving no point more than this (m) is no motion.")
     side_min_share: float = Field(
         0.15, ge=0, le=1, description="A side with less than this share of the object's points counts as absent.")

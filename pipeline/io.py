@@ -18,7 +18,6 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 from plyfile import PlyData, PlyElement
-from scipy.spatial import cKDTree
 
 from .config import InputConfig
 from .errors import InputError
@@ -156,12 +155,11 @@ def thin_points(points: np.ndarray, colors: np.ndarray | None, voxel: float):
     return mean(points), (mean(colors) if colors is not None else None)
 
 
-def point_spacing(points: np.ndarray, sample: int = 5000, seed: int = 0) -> float:
-    """Median nearest-neighbour distance (m) over a random subsample of (N, 3) points."""
-    rng = np.random.default_rng(seed)
-    idx = rng.choice(len(points), size=min(sample, len(points)), replace=False)
-    d, _ = cKDTree(points).query(points[idx], k=2)
-    return float(np.median(d[:, 1]))
+def point_spacing(points: np.ndarray) -> float:
+    """Typical spacing (m) of (N, 3) surface samples: sqrt(surface area per point), from the
+    local density (see :func:`pipeline.supervoxels.estimate_spacing`)."""
+    from .supervoxels import estimate_spacing
+    return float(estimate_spacing(points))
 
 
 def _colors_from_fields(data, names) -> np.ndarray | None:

@@ -1,10 +1,10 @@
 """Step 4: from changed points to objects with a change type and a transform.
 
-1. **Fuse.** The changed points of both sides (points of changed supervoxels) are put on
-   one ``voxel_size`` grid (10 cm, as the paper) and split into 26-connected components.
-2. **Link.** Two components are one object when a dominant transform T carries at least
-   half of one's reference-side points onto the other's changed rescan-side points (an
-   object moved further than its own size gives two components). Components left with a
+1. **Fuse.** The changed points of each side (points of changed supervoxels) are put on a
+   ``voxel_size`` grid (10 cm, as the paper) and split into 26-connected components.
+2. **Link.** A reference and a rescan component are one object when a dominant transform
+   T carries at least half of one onto the other's changed points, or when they share at
+   least ``overlap_link`` of the smaller one's voxels (a small motion, a change in place). Components left with a
    single side are paired by shape too: a "removed" and an "added" component of similar
    size are one moved object when a rigid fit (ICP from a yaw sweep about the vertical
    axis through their centroids) carries one onto the other, and their mean colours
@@ -15,7 +15,8 @@
    rigid transform - the best of the dominant transforms and the yaw-sweep candidates,
    refined by point-to-point ICP on the object's own points - carries at least
    ``moved_fitness`` of each side within ``icp_distance`` of the other, and moves some
-   point by at least ``min_motion``; else ``changed`` (non-rigid or unexplained). When
+   point by at least ``min_motion``; else, when its two sides overlap, ``changed``
+   (non-rigid or unexplained), and when they do not, one ``removed`` and one ``added``. When
    several fits are equally good (a symmetric object), the smallest rotation is taken.
    Points of a moved object that its motion does not explain (farther than twice
    ``icp_distance`` from the other side's changed points once moved) leave it: those the other scan explains
@@ -23,10 +24,11 @@
    own (a moved object touching an added one gives two objects).
 4. **Filter.** Objects with fewer than ``min_points`` points, a bounding-box diagonal under
    ``min_extent``, or thinner than ``min_thickness`` (a flat patch: a hole in one scan
-   that the other scan fills) are dropped.
+   that the other scan fills) are dropped, and so are objects the other scan explains
+   without motion: their *absent share* (the share of their points with no point of the
+   other scan within ``absent_distance``, averaged over their sides) is under ``min_absent``.
 5. **Score** in [0, 1]: for ``moved``, the mean of the two sides' ICP fitness; for the
-   other types, the share of the object's points that the other scan does not explain
-   without motion (no point of the other scan within ``icp_distance``).
+   other types, the absent share.
 """
 
 from __future__ import annotations
@@ -98,6 +100,10 @@ def voxel_components(points: np.ndarray, voxel: float) -> np.ndarray:
     graph = coo_matrix((np.ones(len(r)), (r, c)), shape=(len(uniq), len(uniq)))
     _, comp = connected_components(graph, directed=False)
     return comp[inv.ravel()]
+
+
+def _voxel_keys(points: np.ndarray, voxel: float) -> list:
+    return list(map(tuple, np.floor(points / voxel).astype(np.int64)))
 
 
 def _share_within(src: np.ndarray, tree: cKDTree, d: float) -> float:
@@ -194,26 +200,48 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
     config = config or ObjectsConfig()
     ri, si = np.flatnonzero(ref_changed), np.flatnonzero(res_changed)
     a_all, b_all = ref_points[ri], res_points[si]
-    comp = voxel_components(np.concatenate([a_all, b_all]), config.voxel_size)
-    if len(comp) == 0:
+    if len(ri) + len(si) == 0:
         return []
-    comp_a, comp_b = comp[:len(ri)], comp[len(ri):]
-    n_comp = int(comp.max()) + 1
+    # components per side; reference components are 0..na-1, rescan ones na..na+nb-1
+    comp_a = voxel_components(a_all, config.voxel_size)
+    na = int(comp_a.max()) + 1 if len(comp_a) else 0
+    comp_b = voxel_components(b_all, config.voxel_size) + na
+    n_comp = na + (int(comp_b.max()) + 1 - na if len(comp_b) else 0)
     uf = _UnionFind(n_comp)
     d = config.icp_distance
     tree_b = cKDTree(b_all) if len(b_all) else None
     tree_a = cKDTree(a_all) if len(a_all) else None
+    # link (a) by a dominant transform carrying half a component onto the other side's changes
     for t in transforms:
         inv = np.linalg.inv(t)
         for c in range(n_comp):
-            for pts, tree, m, target_comp in ((a_all[comp_a == c], tree_b, t, comp_b),
-                                              (b_all[comp_b == c], tree_a, inv, comp_a)):
-                if tree is None or len(pts) < config.min_points:
-                    continue
-                dist, j = tree.query(transform_points(m, pts), distance_upper_bound=d)
-                ok = np.isfinite(dist)
-                if ok.mean() >= 0.5:
-                    uf.union(c, int(np.bincount(target_comp[j[ok]]).argmax()))
+            pts, tree, m, target = ((a_all[comp_a == c], tree_b, t, comp_b) if c < na
+                                    else (b_all[comp_b == c], tree_a, inv, comp_a))
+            if tree is None or len(pts) < config.min_points:
+                continue
+            dist, j = tree.query(transform_points(m, pts), distance_upper_bound=d)
+            ok = np.isfinite(dist)
+            if ok.mean() >= 0.5:
+                uf.union(c, int(np.bincount(target[j[ok]]).argmax()))
+    # link (b) by overlap: a reference and a rescan component sharing voxels (small motions,
+    # non-rigid changes in place)
+    if len(a_all) and len(b_all):
+        key_a = _voxel_keys(a_all, config.voxel_size)
+        key_b = _voxel_keys(b_all, config.voxel_size)
+        pairs = {}
+        for ka, ca in zip(key_a, comp_a):
+            pairs.setdefault(ka, set()).add(int(ca))
+        shared: dict[tuple[int, int], int] = {}
+        for kb, cb in set(zip(key_b, comp_b.tolist())):
+            for ca in pairs.get(kb, ()):
+                shared[(ca, cb)] = shared.get((ca, cb), 0) + 1
+        nvox = {}
+        for keys, comps in ((key_a, comp_a), (key_b, comp_b)):
+            for k, c in set(zip(keys, comps.tolist())):
+                nvox[c] = nvox.get(c, 0) + 1
+        for (ca, cb), n in shared.items():
+            if n >= config.overlap_link * min(nvox[ca], nvox[cb]):
+                uf.union(ca, cb)
     groups: dict[int, list[int]] = {}
     for c in range(n_comp):
         groups.setdefault(uf.find(c), []).append(c)
@@ -267,22 +295,34 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
                 a, b = ref_points[ia], res_points[ib]
                 moved = transform_points(m, a)
                 score = 0.5 * (_share_within(moved, cKDTree(b), d) + _share_within(b, cKDTree(moved), d))
+        absent = []   # share of each side that the other scan does not explain without motion
+        if len(ia):
+            absent.append(1 - _share_within(a, tree_res, config.absent_distance))
+        if len(ib):
+            absent.append(1 - _share_within(b, tree_ref, config.absent_distance))
+        if float(np.mean(absent)) < config.min_absent:
+            continue   # the other scan has the same surface there: no change
+        if change != "moved" and len(ia) and len(ib) and not _overlap(a, b, config):
+            # no rigid motion and not in the same place: two things, one gone and one new
+            queue.extend([[ia, ib[:0]], [ia[:0], ib]])
+            continue
         if change != "moved":
             if len(ia) and not len(ib):
                 change = "removed"
             elif len(ib) and not len(ia):
                 change = "added"
-            absent = []
-            if len(ia):
-                absent.append(1 - _share_within(a, tree_res, d))
-            if len(ib):
-                absent.append(1 - _share_within(b, tree_ref, d))
             score = float(np.mean(absent))
         side_a = ObjectSide(a, ref_colors[ia] if ref_colors is not None else None, ia) if len(ia) else None
         side_b = ObjectSide(b, res_colors[ib] if res_colors is not None else None, ib) if len(ib) else None
         objects.append(ChangedObject(len(objects), change, round(float(np.clip(score, 0, 1)), 4),
                                      matrix, side_a, side_b))
     return objects
+
+
+def _overlap(a: np.ndarray, b: np.ndarray, config: ObjectsConfig) -> bool:
+    """Do the two sides occupy the same place (shared voxels >= overlap_link of the smaller)?"""
+    va, vb = set(_voxel_keys(a, config.voxel_size)), set(_voxel_keys(b, config.voxel_size))
+    return len(va & vb) >= config.overlap_link * min(len(va), len(vb))
 
 
 def _substantial(a: np.ndarray, b: np.ndarray, config: ObjectsConfig) -> bool:

@@ -191,7 +191,7 @@ def compute_supervoxels(points: np.ndarray, colors: np.ndarray | None = None,
         Resolutions and importances; None = the defaults.
     spacing : float or None
         Point spacing (m), used only by ``voxel_resolution='auto'``
-        (= max(0.008, spacing)); None = :func:`estimate_spacing` of ``points``.
+        (= max(0.008, auto_voxel_factor x spacing)); None = :func:`estimate_spacing` of ``points``.
 
     Returns
     -------
@@ -212,7 +212,7 @@ def compute_supervoxels(points: np.ndarray, colors: np.ndarray | None = None,
         sp = estimate_spacing(pts) if spacing is None else float(spacing)
         if not np.isfinite(sp) or sp < 0:
             raise InputError(f"spacing must be a finite non-negative length, got {spacing!r}")
-        vs = max(_MIN_AUTO_VOXEL, sp)
+        vs = max(_MIN_AUTO_VOXEL, cfg.auto_voxel_factor * sp)
     else:
         vs = float(cfg.voxel_resolution)
         if not vs > 0:

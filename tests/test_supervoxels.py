@@ -96,7 +96,8 @@ def test_two_touching_boxes_are_not_straddled(two_boxes):
 def test_plane_supervoxel_size_and_count(plane):
     pts, sv = plane
     _check_structure(sv, len(pts))
-    assert 0.008 <= sv.voxel_size <= 0.012  # 'auto' follows the 1 cm spacing
+    f = SupervoxelConfig().auto_voxel_factor
+    assert 0.008 * f <= sv.voxel_size <= 0.012 * f  # 'auto' follows the 1 cm spacing
     area = np.bincount(sv.labels) * (4.0 / len(pts))            # m^2 per supervoxel
     big = area >= 0.1 * SEED ** 2                                 # leave out border slivers
     diameter = np.sqrt(4.0 * area[big] / np.pi)
@@ -181,7 +182,7 @@ def test_every_point_labelled_and_deterministic(two_boxes):
     sv1 = compute_supervoxels(pts, colors, config=cfg, spacing=0.01)
     sv2 = compute_supervoxels(pts.copy(), colors.copy(), config=cfg, spacing=0.01)
     _check_structure(sv1, len(pts))
-    assert sv1.voxel_size == 0.01
+    assert sv1.voxel_size == pytest.approx(0.01 * cfg.auto_voxel_factor)
     for f in ("labels", "centroids", "edges"):
         assert np.array_equal(getattr(sv1, f), getattr(sv2, f))
     # centroids are the mean of each supervoxel's points

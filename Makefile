@@ -1,0 +1,56 @@
+# Objects Can Move: 3D change detection. `make demo` and `make test` do all set-up themselves.
+SHELL := /bin/bash
+VENV  ?= .venv
+PY    := $(VENV)/bin/python
+OCM   := $(VENV)/bin/ocm
+SAMPLE ?= sample
+OUT   ?= out/demo
+
+.PHONY: install install-cutpursuit demo demo-cli test test-fast bench bench-speed serve clean
+
+install: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	@ldconfig -p | grep -q libusb-1.0 || { apt-get update -qq && apt-get install -y -qq libusb-1.0-0; }
+	@python3 -m venv --help >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq python3-venv; }
+	@command -v redis-server >/dev/null || { apt-get update -qq && apt-get install -y -qq redis-server; }
+	test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q --disable-pip-version-check torch==2.13.0
+	$(PY) -m pip install -q --disable-pip-version-check -e ".[service,test]"
+	touch $@
+
+# optional: the released code's cut-pursuit solver (builds from source, about 3 minutes;
+# the 0.1.4 wheel does not import under numpy 2)
+install-cutpursuit: install
+	$(PY) -c "import pycut_pursuit.cp_d1_lsx" 2>/dev/null || \
+	  $(PY) -m pip install -q --no-build-isolation --no-binary pycut-pursuit --no-deps pycut-pursuit==0.1.3
+
+$(SAMPLE)/poses.json: | install
+	$(OCM) synth --out $(SAMPLE) --seed 0
+
+# the main job on the bundled sample: first with the CLI, then through the service (HTTP, worker)
+demo: install $(SAMPLE)/poses.json
+	$(OCM) detect $(SAMPLE)/reference.ply $(SAMPLE)/rescan.ply --poses $(SAMPLE)/poses.json --out $(OUT)
+	$(OCM) eval $(OUT) $(SAMPLE)/ground_truth
+	$(PY) scripts/demo_service.py $(SAMPLE)
+
+demo-cli: install $(SAMPLE)/poses.json
+	$(OCM) detect $(SAMPLE)/reference.ply $(SAMPLE)/rescan.ply --poses $(SAMPLE)/poses.json --out $(OUT)
+
+test: install install-cutpursuit
+	$(PY) -m pytest -q
+
+test-fast: install
+	$(PY) -m pytest -q -m "not slow"
+
+bench-speed: install
+	$(PY) bench/speed.py
+
+bench: bench-speed
+	$(PY) bench/dgcnn_speed.py
+
+serve: install
+	bash scripts/serve.sh
+
+clean:
+	rm -rf $(SAMPLE) out var .pytest_cache
