@@ -1,0 +1,198 @@
+"""Tests of pipeline/objects.py (step 4) on hand-made point sets, and of the
+symmetry-aware transform error of pipeline/metrics.py."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.metrics import rotation_error_deg, self_symmetries, transform_error
+from pipeline.objects import extract_objects, rotation_angle, voxel_components
+
+BOX = (0.5, 0.3, 0.4)
+CENTRE = np.array([1.0, 1.0, 0.2])           # standing on the floor z = 0
+
+
+def _yaw(deg, about):
+    a = np.radians(deg)
+    m = np.eye(4)
+    m[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+    m[:3, 3] = np.asarray(about) - m[:3, :3] @ np.asarray(about)
+    return m
+
+
+def _apply(m, p):
+    return p @ m[:3, :3].T + m[:3, 3]
+
+
+def _box_points(size, centre, spacing, rng, bottom=False):
+    """Uniform random points on the faces of an axis-aligned box (no bottom face by default)."""
+    half = np.asarray(size) / 2
+    out = []
+    for axis in range(3):
+        a, b = [i for i in range(3) if i != axis]
+        area = size[a] * size[b]
+        for sign in (-1, 1):
+            if axis == 2 and sign == -1 and not bottom:
+                continue
+            n = int(area / spacing ** 2)
+            p = np.zeros((n, 3))
+            p[:, a] = rng.uniform(-half[a], half[a], n)
+            p[:, b] = rng.uniform(-half[b], half[b], n)
+            p[:, axis] = sign * half[axis]
+            out.append(p)
+    return np.concatenate(out) + np.asarray(centre)
+
+
+def _floor(spacing=0.03, size=3.0):
+    g = np.arange(0, size, spacing)
+    x, y = np.meshgrid(g, g)
+    return np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
+
+
+def _errors(pred, truth, pts):
+    c = pts.mean(axis=0)
+    te = float(np.linalg.norm(_apply(pred, c[None]) - _apply(truth, c[None])))
+    return te, rotation_error_deg(pred[:3, :3], truth[:3, :3])
+
+
+# --------------------------------------------------------------------------- components
+
+
+def test_voxel_components_gap_5cm_joins_30cm_splits():
+    rng = np.random.default_rng(0)
+    a = rng.uniform([0, 0, 0], [0.2, 0.2, 0.2], size=(300, 3))
+    near = a + [0.25, 0, 0]            # 5 cm gap to a: always within one 10 cm voxel step
+    far = a + [0.5, 0, 0]              # 30 cm gap: at least two voxels apart
+    comp = voxel_components(np.concatenate([a, near]), 0.1)
+    assert len(np.unique(comp)) == 1
+    comp = voxel_components(np.concatenate([a, far]), 0.1)
+    assert len(np.unique(comp)) == 2
+    assert len(np.unique(comp[:300])) == 1 and len(np.unique(comp[300:])) == 1 and comp[0] != comp[300]
+    # diagonal neighbours are connected (26-connectivity)
+    diag = np.array([[0.05, 0.05, 0.05], [0.15, 0.15, 0.15]])
+    assert len(np.unique(voxel_components(diag, 0.1))) == 1
+    assert voxel_components(np.zeros((0, 3)), 0.1).shape == (0,)
+
+
+def test_voxel_components_negative_coordinates():
+    pts = np.array([[-1.05, 0, 0], [-0.95, 0, 0], [-0.6, 0, 0], [0.4, 0, 0]])
+    comp = voxel_components(pts, 0.1)
+    assert comp[0] == comp[1] and len({comp[1], comp[2], comp[3]}) == 3
+
+
+# --------------------------------------------------------------------------- extract_objects
+
+
+@pytest.fixture(scope="module")
+def moved_scene():
+    rng = np.random.default_rng(1)
+    floor = _floor(0.04)
+    box_a = _box_points(BOX, CENTRE, 0.02, rng)
+    t = _yaw(25.0, CENTRE)
+    t[:3, 3] += [0.9, 0.5, 0.0]
+    box_b = _apply(t, _box_points(BOX, CENTRE, 0.02, rng))       # an independent sample, moved
+    ref = np.concatenate([floor, box_a])
+    res = np.concatenate([floor + rng.normal(0, 0.001, floor.shape), box_b])
+    ref_changed = np.r_[np.zeros(len(floor), bool), np.ones(len(box_a), bool)]
+    res_changed = np.r_[np.zeros(len(floor), bool), np.ones(len(box_b), bool)]
+    return ref, ref_changed, res, res_changed, t, box_a
+
+
+@pytest.mark.parametrize("given", [True, False], ids=["with-transform", "yaw-sweep"])
+def test_moved_box_is_one_moved_object_with_its_transform(moved_scene, given):
+    ref, ref_changed, res, res_changed, t, box_a = moved_scene
+    objs = extract_objects(ref, None, ref_changed, res, None, res_changed, [t] if given else [])
+    assert len(objs) == 1
+    o = objs[0]
+    assert o.change == "moved"
+    assert o.transform is not None and o.transform.shape == (4, 4)
+    te, re = _errors(o.transform, t, box_a)
+    assert te < 0.01 and re < 1.0
+    assert o.reference is not None and o.rescan is not None
+    assert len(o.reference.index) > 0.9 * ref_changed.sum() and len(o.rescan.index) > 0.9 * res_changed.sum()
+    assert ref_changed[o.reference.index].all() and res_changed[o.rescan.index].all()
+    assert 0.6 <= o.score <= 1.0
+    assert o.id == 0
+
+
+def test_removed_and_added_boxes(moved_scene):
+    ref, ref_changed, res, res_changed, t, box_a = moved_scene
+    n_floor = int((~ref_changed).sum())
+    floor = ref[:n_floor]
+    # removed: the box is in the reference only
+    objs = extract_objects(ref, None, ref_changed, floor, None, np.zeros(n_floor, bool), [])
+    assert [o.change for o in objs] == ["removed"]
+    assert objs[0].rescan is None and objs[0].transform is None
+    assert len(objs[0].reference.index) == ref_changed.sum()
+    assert objs[0].score > 0.9                      # the rescan has nothing where it stood
+    # added: the box is in the rescan only
+    objs = extract_objects(floor, None, np.zeros(n_floor, bool), res, None, res_changed, [])
+    assert [o.change for o in objs] == ["added"]
+    assert objs[0].reference is None and objs[0].transform is None
+    assert len(objs[0].rescan.index) == res_changed.sum()
+
+
+def test_flat_patch_is_dropped():
+    # a hole in the rescan's floor: the reference's floor patch is "changed" but flat
+    ref = _floor()
+    hole = (np.abs(ref[:, 0] - 1.5) < 0.3) & (np.abs(ref[:, 1] - 1.5) < 0.3)
+    res = ref[~hole]
+    assert hole.sum() > 300
+    objs = extract_objects(ref, None, hole, res, None, np.zeros(len(res), bool), [])
+    assert objs == []
+
+
+def test_tiny_clusters_are_dropped_and_real_objects_kept():
+    rng = np.random.default_rng(2)
+    floor = _floor()
+    box = _box_points(BOX, CENTRE, 0.015, rng)
+    speck = rng.uniform(-0.01, 0.01, size=(10, 3)) + [2.5, 2.5, 0.5]      # 10 points, 2 cm
+    ref = np.concatenate([floor, box, speck])
+    changed = np.r_[np.zeros(len(floor), bool), np.ones(len(box) + len(speck), bool)]
+    objs = extract_objects(ref, None, changed, floor, None, np.zeros(len(floor), bool), [])
+    assert len(objs) == 1 and objs[0].change == "removed"
+    assert not np.isin(np.arange(len(floor) + len(box), len(ref)), objs[0].reference.index).any()
+    # the speck alone gives nothing
+    only = np.zeros(len(ref), bool)
+    only[-10:] = True
+    assert extract_objects(ref, None, only, floor, None, np.zeros(len(floor), bool), []) == []
+
+
+def test_nothing_changed_gives_no_objects():
+    floor = _floor()
+    none = np.zeros(len(floor), bool)
+    assert extract_objects(floor, None, none, floor, None, none, []) == []
+
+
+def test_rotation_angle():
+    assert rotation_angle(np.eye(4)) == pytest.approx(0.0)
+    assert rotation_angle(_yaw(37.0, (1, 2, 3))) == pytest.approx(37.0)
+
+
+# --------------------------------------------------------------------------- metrics
+
+
+def test_transform_error_is_symmetry_aware():
+    rng = np.random.default_rng(3)
+    centre = np.array([1.0, 2.0, 0.15])
+    square = _box_points((0.4, 0.4, 0.3), centre, 0.01, rng)           # 90-degree symmetric
+    move = np.eye(4)
+    move[:3, 3] = [0.5, -0.3, 0.0]
+    for deg in (180.0, 90.0):
+        truth = move @ _yaw(deg, square.mean(axis=0))
+        te, re = transform_error(move, truth, square)
+        assert te < 1e-6 and re < 1e-6
+    assert len(self_symmetries(square)) == 4
+    # not symmetric: a box with a post at one corner; a half turn is then a real error
+    post = _box_points((0.05, 0.05, 0.5), centre + [0.3, 0.15, 0.1], 0.01, rng)
+    asym = np.concatenate([_box_points((0.6, 0.3, 0.3), centre, 0.01, rng), post])
+    assert len(self_symmetries(asym)) == 1
+    truth = move @ _yaw(180.0, asym.mean(axis=0))
+    te, re = transform_error(move, truth, asym)
+    assert re == pytest.approx(180.0, abs=1e-6)
+    # and a plain error is measured as it is
+    pred = move.copy()
+    pred[:3, 3] += [0.03, 0.0, 0.04]
+    te, re = transform_error(pred, move, asym)
+    assert te == pytest.approx(0.05) and re == pytest.approx(0.0, abs=1e-6)

@@ -1,0 +1,199 @@
+"""Tests of pipeline/registration.py: Kabsch, RANSAC, iterative RANSAC, mutual matching,
+static filter, and the end-to-end step 2."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from pipeline.config import RegistrationConfig
+from pipeline.registration import (dominant_transforms, iterative_ransac, kabsch, match_descriptors,
+                                   ransac_rigid, static_filter)
+
+
+def _rigid(rng, angle_deg=None, shift=1.0):
+    r = Rotation.random(random_state=rng.integers(1 << 31)).as_matrix() if angle_deg is None else \
+        Rotation.from_rotvec(np.radians(angle_deg) * _unit(rng.normal(size=3))).as_matrix()
+    m = np.eye(4)
+    m[:3, :3] = r
+    m[:3, 3] = rng.uniform(-shift, shift, 3)
+    return m
+
+
+def _unit(v):
+    return v / np.linalg.norm(v)
+
+
+def _apply(m, p):
+    return p @ m[:3, :3].T + m[:3, 3]
+
+
+def _errors(a, b):
+    rot = np.degrees(Rotation.from_matrix(a[:3, :3] @ b[:3, :3].T).magnitude())
+    return float(rot), float(np.linalg.norm(a[:3, 3] - b[:3, 3]))
+
+
+# --------------------------------------------------------------------------- kabsch
+
+
+def test_kabsch_exact_on_noise_free_data():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        m = _rigid(rng, shift=5.0)
+        src = rng.uniform(-2, 2, size=(int(rng.integers(3, 200)), 3))
+        t = kabsch(src, _apply(m, src))
+        assert np.allclose(t, m, atol=1e-9)
+        assert np.linalg.det(t[:3, :3]) == pytest.approx(1.0)
+        assert np.allclose(t[3], [0, 0, 0, 1])
+
+
+def test_kabsch_never_returns_a_reflection():
+    rng = np.random.default_rng(1)
+    src = rng.uniform(-1, 1, size=(50, 3))
+    mirrored = src * [1, 1, -1]                     # the best orthogonal fit is a reflection
+    t = kabsch(src, mirrored)
+    assert np.linalg.det(t[:3, :3]) == pytest.approx(1.0)
+    assert np.allclose(t[:3, :3] @ t[:3, :3].T, np.eye(3), atol=1e-9)
+
+
+def test_kabsch_batched():
+    rng = np.random.default_rng(2)
+    ms = [_rigid(rng) for _ in range(7)]
+    src = rng.uniform(-1, 1, size=(7, 3, 3))
+    dst = np.stack([_apply(m, s) for m, s in zip(ms, src)])
+    out = kabsch(src, dst)
+    assert out.shape == (7, 4, 4)
+    for o, m in zip(out, ms):
+        assert np.allclose(o, m, atol=1e-8)
+
+
+# --------------------------------------------------------------------------- RANSAC
+
+
+def test_ransac_recovers_a_transform_among_half_outliers():
+    rng = np.random.default_rng(3)
+    m = _rigid(rng, angle_deg=35.0, shift=2.0)
+    n = 400
+    src = rng.uniform(0, 4, size=(n, 3))
+    dst = _apply(m, src) + rng.normal(0, 0.003, size=(n, 3))
+    out = rng.random(n) < 0.5
+    dst[out] = rng.uniform(-2, 6, size=(out.sum(), 3))
+    t, inl = ransac_rigid(src, dst, 0.05, 2000, np.random.default_rng(0))
+    rot, trans = _errors(t, m)
+    assert rot < 1.0 and trans < 0.01
+    assert inl.dtype == bool and inl.shape == (n,)
+    assert np.array_equal(inl[~out], np.ones((~out).sum(), bool))     # all true inliers
+    assert inl[out].sum() <= 3                                        # (nearly) no outliers
+
+
+def test_iterative_ransac_finds_two_planted_transforms():
+    rng = np.random.default_rng(4)
+    t1, t2 = _rigid(rng, angle_deg=30.0, shift=1.5), _rigid(rng, angle_deg=-60.0, shift=1.5)
+    a1, a2 = rng.uniform(0, 1, size=(200, 3)), rng.uniform(2, 3, size=(120, 3))
+    noise = rng.uniform(0, 3, size=(150, 3))
+    src = np.concatenate([a1, a2, noise])
+    dst = np.concatenate([_apply(t1, a1), _apply(t2, a2), rng.uniform(0, 3, size=(150, 3))])
+    perm = rng.permutation(len(src))
+    found = iterative_ransac(src[perm], dst[perm], RegistrationConfig(inlier_distance=0.03))
+    assert len(found) >= 2
+    assert found[0].inliers >= found[1].inliers
+    assert found[0].inliers == pytest.approx(200, abs=5) and found[1].inliers == pytest.approx(120, abs=5)
+    for f, truth in zip(found[:2], (t1, t2)):
+        rot, trans = _errors(f.matrix, truth)
+        assert rot < 1.0 and trans < 0.01
+    # anything after the two planted ones is a chance fit of a few outliers
+    assert all(f.inliers < 20 for f in found[2:])
+
+
+@pytest.mark.timeout(30)
+def test_iterative_ransac_stops_on_pure_random_correspondences():
+    rng = np.random.default_rng(5)
+    src, dst = rng.uniform(0, 5, size=(1000, 3)), rng.uniform(0, 5, size=(1000, 3))
+    start = time.monotonic()
+    found = iterative_ransac(src, dst, RegistrationConfig(inlier_distance=0.05, min_inliers=10))
+    assert found == []                              # no model of 10 inliers in noise
+    # with the released code's 0.5 m inlier distance chance fits abound and, with the weakest
+    # stop rule (3 inliers), only max_rounds ends the loop
+    cfg = RegistrationConfig(inlier_distance=0.5, min_inliers=3, max_rounds=6, top_k=100,
+                             ransac_iterations=300)
+    found = iterative_ransac(src, dst, cfg)
+    assert len(found) == 6
+    assert time.monotonic() - start < 20
+
+
+def test_iterative_ransac_keeps_top_k_by_inliers():
+    rng = np.random.default_rng(6)
+    src, dst, truths = [], [], []
+    for i, n in enumerate((30, 90, 60, 45)):
+        m = _rigid(rng, angle_deg=20 + 15 * i, shift=2.0)
+        a = rng.uniform(3 * i, 3 * i + 1, size=(n, 3))
+        src.append(a)
+        dst.append(_apply(m, a))
+        truths.append((n, m))
+    found = iterative_ransac(np.concatenate(src), np.concatenate(dst),
+                             RegistrationConfig(inlier_distance=0.02, top_k=2))
+    assert [f.inliers for f in found] == [90, 60]
+
+
+def test_iterative_ransac_with_too_few_matches():
+    assert iterative_ransac(np.zeros((2, 3)), np.ones((2, 3))) == []
+
+
+# --------------------------------------------------------------------------- matching
+
+
+def test_mutual_check_filters_one_sided_nearest_neighbours():
+    # a0's nearest in b is b0, but b0's nearest in a is a1: (0, 0) is not mutual; (1, 0) is.
+    # a2 <-> b1 are each other's nearest.
+    a = np.array([[0.0, 0.0], [0.9, 0.0], [5.0, 5.0]])
+    b = np.array([[1.0, 0.0], [5.1, 5.0]])
+    mutual = {tuple(p) for p in match_descriptors(a, b, mutual=True)}
+    plain = {tuple(p) for p in match_descriptors(a, b, mutual=False)}
+    assert plain == {(0, 0), (1, 0), (2, 1)}
+    assert mutual == {(1, 0), (2, 1)}
+
+
+def test_mutual_check_on_random_descriptors_drops_something():
+    rng = np.random.default_rng(7)
+    a, b = rng.normal(size=(300, 8)), rng.normal(size=(200, 8))
+    plain = match_descriptors(a, b, mutual=False)
+    mutual = match_descriptors(a, b, mutual=True)
+    assert len(plain) == 300 and len(mutual) < len(plain)
+    # every kept pair is really mutual
+    for i, j in mutual:
+        assert np.argmin(((a[i] - b) ** 2).sum(1)) == j and np.argmin(((b[j] - a) ** 2).sum(1)) == i
+
+
+def test_match_descriptors_empty():
+    assert match_descriptors(np.zeros((0, 4)), np.ones((5, 4))).shape == (0, 2)
+
+
+def test_static_filter_drops_short_matches():
+    pa = np.array([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0], [3.0, 0, 0]])
+    pb = np.array([[0.05, 0, 0], [1.0, 0.19, 0], [2.0, 0.21, 0], [3.0, 0, 1.0]])
+    pairs = np.array([[0, 0], [1, 1], [2, 2], [3, 3], [0, 3]])
+    kept = static_filter(pa, pb, pairs, 0.2)
+    assert kept.tolist() == [[2, 2], [3, 3], [0, 3]]
+    assert static_filter(pa, pb, pairs, 0.0).tolist() == pairs.tolist()
+
+
+def test_dominant_transforms_end_to_end():
+    # a static room (identical descriptors and points) and one object moved by T
+    rng = np.random.default_rng(8)
+    room = rng.uniform(0, 4, size=(500, 3))
+    obj = rng.uniform(0, 0.6, size=(150, 3)) + [1, 1, 0]
+    t = _rigid(rng, angle_deg=25.0, shift=0.0)
+    t[:3, 3] += [1.2, 0.3, 0.0]
+    pa = np.concatenate([room, obj])
+    pb = np.concatenate([room + rng.normal(0, 0.002, room.shape), _apply(t, obj)])
+    desc = rng.normal(size=(len(pa), 16))
+    transforms, counts = dominant_transforms(pa, desc, pb, desc + rng.normal(0, 0.01, desc.shape),
+                                             RegistrationConfig(inlier_distance=0.03))
+    assert counts["matches"] == len(pa)
+    assert counts["non_static_matches"] == 150        # the room's matches are static
+    assert len(transforms) >= 1
+    rot, trans = _errors(transforms[0].matrix, t)
+    assert rot < 1.0 and trans < 0.01 and transforms[0].inliers == 150
