@@ -25,7 +25,7 @@ def _serve(argv: list[str]) -> int:
 
     migrate(get_settings().db_url)  # once, before any worker process starts
     uvicorn.run("service.app:create_app", factory=True, host=args.host, port=args.port, workers=args.workers,
-                log_level=args.log_level, proxy_headers=True, access_log=False)
+                log_level=args.log_level, proxy_headers=True, access_log=False, log_config=None)
     return 0
 
 

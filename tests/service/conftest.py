@@ -9,6 +9,11 @@ import uuid
 from pathlib import Path
 
 import pytest
+import tempfile
+
+from hypothesis.configuration import set_hypothesis_home_dir
+
+set_hypothesis_home_dir(tempfile.mkdtemp(prefix="ocm-hypothesis-"))  # keep .hypothesis/ out of the work tree
 
 from svc_harness import FAST_CONFIG, PG_ADMIN_URL, PY, REDIS_URL, ROOT, SYNTH, Deployment
 

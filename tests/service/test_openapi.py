@@ -43,7 +43,7 @@ schema = schemathesis.openapi.from_path(SPEC)
 
 
 @schema.parametrize()
-@settings(max_examples=6, deadline=None, derandomize=True,
+@settings(max_examples=6, deadline=None, derandomize=True, database=None,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much, HealthCheck.function_scoped_fixture])
 @pytest.mark.timeout(120)
 def test_api_honours_its_schema(case, live):
