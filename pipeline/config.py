@@ -96,6 +96,13 @@ class DescriptorConfig(_Strict):
     normal_radius: float = Field(0.08, gt=0, description="Normal estimation radius (m).")
     dgcnn_weights: str | None = Field(
         None, description="Path of the DGCNN state_dict; None = environment variable OCM_DGCNN_WEIGHTS.")
+    dgcnn_layer: Literal["stages", "conv7", "conv8"] = Field(
+        "stages", description="DGCNN layer used as the descriptor: 'stages' (192-d EdgeConv outputs; best "
+        "nearest-neighbour matches on the 3RScan sub-scans), 'conv7' (512-d) or 'conv8' (256-d).")
+    dgcnn_device: Literal["auto", "cpu", "cuda"] = Field(
+        "auto", description="Device for the DGCNN; 'auto' = CUDA when available.")
+    dgcnn_threads: int | None = Field(
+        None, ge=1, description="torch CPU threads for the DGCNN; None = all CPUs this process may use.")
 
 
 class RegistrationConfig(_Strict):

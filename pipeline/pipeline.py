@@ -156,18 +156,19 @@ def detect_changes(reference: str | Path | Scan, rescan: str | Path | Scan,
     prog.stage("descriptors")
     descriptor = get_descriptor(cfg.descriptor)
     eyes = np.array([c.center for c in cameras])
+    thinned = [thin_points(scan.points, scan.colors, cfg.descriptor.voxel_size) for scan in (ref, res)]
+    if hasattr(descriptor, "with_frame"):  # descriptors with room-normalised inputs share one frame
+        descriptor = descriptor.with_frame(thinned[0][0], thinned[1][0])
+    all_det = np.concatenate([initial.reference_points, initial.rescan_points])
     sides = []
-    for k, (scan, det_pts) in enumerate(((ref, initial.reference_points), (res, initial.rescan_points))):
-        pts, cols = thin_points(scan.points, scan.colors, cfg.descriptor.voxel_size)
+    for k, (pts, cols) in enumerate(thinned):
         normals = oriented_normals(pts, cfg.descriptor.normal_radius, eyes)
         desc = descriptor.describe(pts, cols, normals)
         if cfg.registration.match_region == "detections":
-            all_det = np.concatenate([initial.reference_points, initial.rescan_points])
+            keep = np.zeros(len(pts), dtype=bool)
             if len(all_det):
                 d, _ = cKDTree(all_det).query(pts, distance_upper_bound=cfg.registration.region_radius)
                 keep = np.isfinite(d)
-            else:
-                keep = np.zeros(len(pts), dtype=bool)
             pts, desc = pts[keep], desc[keep]
         sides.append((pts, desc))
         prog.report(0.5 * (k + 1))

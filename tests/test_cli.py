@@ -1,0 +1,124 @@
+"""The ``ocm`` command line: bad input gives exit code 2 and one line naming the problem."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+OCM = [sys.executable, "-m", "pipeline.cli"]
+
+
+def run(*args, cwd=None) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if k != "OCM_TRACEBACK"}
+    return subprocess.run([*OCM, *map(str, args)], capture_output=True, text=True, cwd=cwd, env=env, timeout=300)
+
+
+def box_mesh(path: Path, size=1.0, offset=(0.0, 0.0, 0.0)) -> Path:
+    m = o3d.geometry.TriangleMesh.create_box(size, size, size).translate(offset)
+    o3d.io.write_triangle_mesh(str(path), m)
+    return path
+
+
+def poses_file(path: Path, c2w: np.ndarray) -> Path:
+    path.write_text(json.dumps({"intrinsics": {"width": 64, "height": 48, "fx": 50.0, "fy": 50.0,
+                                               "cx": 31.5, "cy": 23.5},
+                                "convention": "opencv", "frames": [{"camera_to_world": c2w.tolist()}]}))
+    return path
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cli")
+    good = box_mesh(d / "box.ply")
+    (d / "broken.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 10\n"
+                                   b"property float x\nend_header\n\x00\x01")
+    (d / "empty.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\n"
+                                 "property float y\nproperty float z\nend_header\n")
+    np.save(d / "few.npy", np.random.default_rng(0).random((50, 3)))
+    nan = np.random.default_rng(0).random((500, 3))
+    nan[7, 1] = np.nan
+    np.save(d / "nan.npy", nan)
+    np.save(d / "huge.npy", np.random.default_rng(0).random((500, 3)) * 2000.0)
+    (d / "scan.abc").write_text("1 2 3\n")
+    look_away = np.eye(4)
+    look_away[:3, 3] = [0.5, 0.5, -5.0]
+    look_away[:3, :3] = np.diag([1.0, -1.0, -1.0])  # looks along -z, away from the box above it
+    poses_file(d / "away.json", look_away)
+    (d / "malformed.json").write_text('{"intrinsics": {"width": 64, "height": 48, "fx": 50, "fy": 50, '
+                                      '"cx": 31.5, "cy": 23.5}, '
+                                      '"frames": [{"camera_to_world": [[1, 0, 0], [0, 1, 0]]}]}')
+    (d / "no_intrinsics.json").write_text('{"frames": [{"camera_to_world": [[1, 0, 0, 0], [0, 1, 0, 0], '
+                                          '[0, 0, 1, 0], [0, 0, 0, 1]]}]}')
+    (d / "notjson.json").write_text("{frames: ")
+    bad_pose = np.eye(4)
+    bad_pose[0, 3] = np.inf
+    poses_file(d / "inf.json", bad_pose)
+    (d / "unknown_key.json").write_text('{"detection": {"no_such_key": 1}}')
+    return d
+
+
+CASES = [
+    ("missing", ["nope.ply", "box.ply"], "file not found"),
+    ("unknown format", ["scan.abc", "box.ply"], "unknown format"),
+    ("broken", ["broken.ply", "box.ply"], "cannot read"),
+    ("empty", ["empty.ply", "box.ply"], "empty geometry"),
+    ("few points", ["few.npy", "box.ply"], "only 50 points"),
+    ("non-finite", ["nan.npy", "box.ply"], "non-finite"),
+    ("too large", ["huge.npy", "box.ply"], "larger than 1 km"),
+    ("poses see nothing", ["box.ply", "box.ply", "--poses", "away.json"], "sees"),
+    ("malformed poses", ["box.ply", "box.ply", "--poses", "malformed.json"], "camera_to_world must be 4x4"),
+    ("poses without intrinsics", ["box.ply", "box.ply", "--poses", "no_intrinsics.json"], "no intrinsics"),
+    ("poses not JSON", ["box.ply", "box.ply", "--poses", "notjson.json"], "not valid JSON"),
+    ("non-finite pose", ["box.ply", "box.ply", "--poses", "inf.json"], "non-finite"),
+    ("unknown config key", ["box.ply", "box.ply", "--config", "unknown_key.json"], "no_such_key"),
+    ("missing poses file", ["box.ply", "box.ply", "--poses", "nope.json"], "file not found"),
+]
+
+
+@pytest.mark.parametrize("name,args,needle", CASES, ids=[c[0] for c in CASES])
+def test_bad_input_exit_code_2_and_one_line(files, tmp_path, name, args, needle):
+    p = run("detect", *args, "--out", tmp_path / "out", "--quiet", cwd=files)
+    assert p.returncode == 2, (p.returncode, p.stderr)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, p.stderr
+    assert "Traceback" not in p.stderr
+    assert needle in lines[0], lines[0]
+    assert not (tmp_path / "out" / "result.json").exists()
+
+
+def test_config_prints_defaults_as_json():
+    p = run("config")
+    assert p.returncode == 0
+    cfg = json.loads(p.stdout)
+    assert cfg["optimization"]["p_changed_detected"] == 0.8      # the paper's unary
+    assert cfg["supervoxels"]["seed_resolution"] == 0.1
+    assert cfg["registration"]["top_k"] == 5
+    assert cfg["objects"]["voxel_size"] == 0.1
+
+
+def test_config_refuses_unknown_keys():
+    from pydantic import ValidationError
+
+    from pipeline.config import PipelineConfig
+    with pytest.raises(ValidationError):
+        PipelineConfig.model_validate({"registration": {"topk": 3}})
+    with pytest.raises(ValidationError):
+        PipelineConfig.model_validate({"no_stage": {}})
+
+
+def test_unchanged_pair_runs_and_finds_nothing(files, tmp_path):
+    """Two identical boxes seen by generated views: exit 0, result.json with no object."""
+    p = run("detect", "box.ply", "box.ply", "--out", tmp_path / "out", cwd=files)
+    assert p.returncode == 0, p.stderr
+    res = json.loads((tmp_path / "out" / "result.json").read_text())
+    assert res["objects"] == []
+    assert res["inputs"]["poses"] == "generated" and res["inputs"]["views"] > 0
+    assert "render" in p.stderr and "%" in p.stderr   # the progress bar shows the stages
+    assert (tmp_path / "out" / "changes.ply").is_file()
