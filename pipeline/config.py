@@ -117,8 +117,8 @@ class RegistrationConfig(_Strict):
     inlier_distance: float = Field(
         0.08, gt=0, description="RANSAC inlier distance (m). Released code: 0.5, which lets one model absorb all.")
     ransac_iterations: int = Field(2000, ge=1, description="Hypotheses per RANSAC round.")
-    min_inliers: int = Field(10, ge=3, description="A round whose best model has fewer inliers ends the loop.")
-    max_rounds: int = Field(20, ge=1, description="At most this many RANSAC rounds (ours: bounds the time; "
+    min_inliers: int = Field(15, ge=3, description="A round whose best model has fewer inliers ends the loop.")
+    max_rounds: int = Field(15, ge=1, description="At most this many RANSAC rounds (ours: bounds the time; "
                             "rounds after the top-k rarely matter).")
     top_k: int = Field(5, ge=1, description="Keep the k transforms with most inliers (paper: 5).")
     seed: int = Field(0, description="Random seed (results are deterministic for a seed).")

@@ -43,7 +43,7 @@ class InitialDetections:
     reference_changed (N_S,) / rescan_changed (N_R,) bool: initially changed scan points.
     threshold : the depth-difference threshold used (m).
     valid_pixels, changed_pixels : counts over all views.
-    coverage : share of the reference's points seen by at least one view.
+    coverage : share of the reference's points seen by at least one view (on a 20k-point sample).
     """
 
     reference_points: np.ndarray
@@ -153,7 +153,8 @@ def detect_initial_changes(reference: Scan, rescan: Scan, cameras: list[Camera],
     radius = config.assign_radius or 1.5 * max(reference.spacing, rescan.spacing)
     ref_changed = _near(reference.points, ref_pts, radius)
     res_changed = _near(rescan.points, res_pts, radius)
-    coverage = float(seen_mask(reference.points, d_s, cameras, 3 * reference.spacing + 0.01).mean())
+    sample = reference.points[np.random.default_rng(0).permutation(len(reference.points))[:20000]]
+    coverage = float(seen_mask(sample, d_s, cameras, 3 * reference.spacing + 0.01).mean())
     if progress:
         progress(1.0)
     return InitialDetections(ref_pts, res_pts, ref_changed, res_changed, threshold,
