@@ -130,25 +130,36 @@ def _cmd_synth(args) -> int:
     return 0
 
 
+def _fmt(v) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.3f}"
+    return str(v)
+
+
 def _cmd_eval(args) -> int:
-    from .metrics import score_objects
+    from .metrics import METRIC_NAMES, evaluate
     for d in (args.result_dir, args.truth_dir):
         if not (Path(d) / "result.json").is_file():
             raise InputError(f"eval: no result.json in {d}", "missing_file")
-    scores = score_objects(args.result_dir, args.truth_dir, voxel=args.voxel)
-    rows = [{"id": s.id, "change": s.change, "predicted": s.predicted_change, "iou": round(s.iou, 3),
-             "iou_reference": s.iou_reference, "iou_rescan": s.iou_rescan,
-             "translation_error_m": s.translation_error, "rotation_error_deg": s.rotation_error} for s in scores]
+    res = evaluate(args.result_dir, args.truth_dir, voxel=args.voxel, point_tolerance=args.point_tolerance)
+    res.pop("counts")
     if args.json:
-        print(json.dumps(rows, indent=2))
+        print(json.dumps(res, indent=2))
         return 0
-    print(f"{'gt':>3}  {'change':<8} {'found as':<9} {'IoU':>5}  transform error")
+    rows = res["objects"]
+    if rows:
+        print(f"{'gt':>3}  {'change':<8} {'found as':<9} {'IoU':>5}  transform error")
     for r in rows:
         te = (f"{r['translation_error_m'] * 100:.1f} cm, {r['rotation_error_deg']:.1f} deg"
               if r["translation_error_m"] is not None else "")
-        print(f"{r['id']:>3}  {r['change']:<8} {str(r['predicted']):<9} {r['iou']:>5.2f}  {te}")
-    found = sum(r["iou"] > 0.5 for r in rows)
-    print(f"{found}/{len(rows)} ground-truth objects found with IoU > 0.5")
+        print(f"{r['object']:>3}  {r['change']:<8} {str(r['predicted']):<9} {r['iou']:>5.2f}  {te}")
+    if not rows:
+        print("no ground-truth change (a no-change pair)")
+    print()
+    for key, name in METRIC_NAMES.items():
+        print(f"{name:<64} {_fmt(res[key])}")
     return 0
 
 
@@ -180,6 +191,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("result_dir")
     e.add_argument("truth_dir")
     e.add_argument("--voxel", type=float, default=0.1, help="IoU voxel size (m)")
+    e.add_argument("--point-tolerance", type=float, default=0.01, help="accuracy / completeness distance (m)")
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=_cmd_eval)
     for name in SERVICE_COMMANDS:
