@@ -67,7 +67,7 @@ def load_scan(path: str | Path, config: InputConfig | None = None, role: str = "
     except Exception as exc:  # the reader's own message is the useful part
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise InputError(f"{role}: cannot read {path.name}: {first}", "unreadable_file") from None
-    return scan_from_arrays(vertices, colors, triangles, config, role=role)
+    return scan_from_arrays(vertices, colors, triangles, config, role=f"{role} {path.name}")
 
 
 def scan_from_arrays(vertices: np.ndarray, colors: np.ndarray | None, triangles: np.ndarray | None,

@@ -154,13 +154,10 @@ def optimize(reference: SideGraph, rescan: SideGraph, transforms: list[np.ndarra
 def _cut_pursuit(p: np.ndarray, edges: np.ndarray, consistent: np.ndarray,
                  config: OptimizationConfig) -> np.ndarray:
     try:
-        from pycut_pursuit import cp_d1_lsx  # type: ignore
+        from pycut_pursuit.cp_d1_lsx import cp_d1_lsx  # type: ignore
     except ImportError:
-        try:
-            from cp_d1_lsx import cp_d1_lsx  # type: ignore
-        except ImportError:
-            raise InputError("optimization.method='cutpursuit' needs the optional extra: "
-                             "pip install 'objects-can-move[cutpursuit]'", "missing_extra") from None
+        raise InputError("optimization.method='cutpursuit' needs pycut-pursuit built against this numpy: "
+                         "make install-cutpursuit", "missing_extra") from None
     m = len(p)
     if len(edges) and len(consistent):
         ok = (consistent[:, edges[:, 0]] & consistent[:, edges[:, 1]]).any(axis=0)
