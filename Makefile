@@ -22,8 +22,12 @@ $(VENV)/.installed: pyproject.toml
 # optional: the released code's cut-pursuit solver (builds from source, about 3 minutes;
 # the 0.1.4 wheel does not import under numpy 2)
 install-cutpursuit: install
-	$(PY) -c "import pycut_pursuit.cp_d1_lsx" 2>/dev/null || \
-	  $(PY) -m pip install -q --no-build-isolation --no-binary pycut-pursuit --no-deps pycut-pursuit==0.1.3
+	@$(PY) -c "import pycut_pursuit.cp_d1_lsx" 2>/dev/null || { \
+	  $(PY) -m pip install -q --disable-pip-version-check setuptools wheel && \
+	  $(PY) -m pip install -q --disable-pip-version-check --force-reinstall --no-build-isolation \
+	    --no-binary pycut-pursuit --no-deps pycut-pursuit==0.1.3 && \
+	  $(PY) -c "import pycut_pursuit.cp_d1_lsx"; } || \
+	  echo "warning: pycut-pursuit did not build; optimization.method=cutpursuit stays unavailable"
 
 $(SAMPLE)/poses.json: | install
 	$(OCM) synth --out $(SAMPLE) --seed 0

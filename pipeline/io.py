@@ -282,8 +282,9 @@ def validate_rigid(m: np.ndarray, what: str, tol: float = 1e-3) -> np.ndarray:
 
 
 def transform_points(m: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Apply a 4x4 transform to (N, 3) points."""
-    return points @ m[:3, :3].T + m[:3, 3]
+    """Apply a 4x4 transform to (N, 3) points (einsum: a (N, 3) x (3, 3) matmul goes through
+    BLAS and is several times slower here)."""
+    return np.einsum("ij,nj->ni", m[:3, :3], points) + m[:3, 3]
 
 
 def write_points_ply(path: str | Path, points: np.ndarray, colors: np.ndarray | None = None,

@@ -3,6 +3,10 @@
     load -> views -> step 1 (render + detect) -> supervoxels -> descriptors
          -> step 2 (registration) -> step 3 (optimization) -> step 4 (objects)
 
+``method`` picks what runs after step 1: ``ours``, or one of the paper's baselines
+(``pipeline/baselines.py``). :func:`run_methods` runs several methods on one pair and
+computes each shared stage once (the benchmark).
+
 Each stage lives in its own module; this one only strings them together, times them and
 reports progress. ``progress(stage, fraction)`` is called with the overall fraction in
 [0, 1]; raising :class:`~pipeline.errors.Cancelled` inside it stops the run.
@@ -26,7 +30,7 @@ from .features import get_descriptor
 from .io import load_scan, load_transform, thin_points, transform_points
 from .objects import extract_objects
 from .optimization import SideGraph, optimize
-from .registration import dominant_transforms
+from .registration import RigidTransform, dominant_transforms
 from .result import ChangeResult
 from .scan import Scan
 from .supervoxels import compute_supervoxels
@@ -36,7 +40,8 @@ ProgressFn = Callable[[str, float], None]
 
 # share of the run each stage takes (for the overall fraction)
 STAGES = {"load": 0.05, "views": 0.02, "render": 0.25, "detect": 0.08, "supervoxels": 0.15,
-          "descriptors": 0.15, "registration": 0.08, "optimization": 0.1, "objects": 0.12}
+          "descriptors": 0.15, "registration": 0.08, "optimization": 0.1, "objects": 0.12,
+          "taneja": 0.1, "ransac-inliers": 0.02}
 
 
 class _Progress:
@@ -71,7 +76,7 @@ def transform_scan(scan: Scan, m: np.ndarray) -> Scan:
     """The scan moved by the 4x4 rigid transform ``m``."""
     rot = m[:3, :3]
     return replace(scan, points=transform_points(m, scan.points),
-                   normals=None if scan.normals is None else scan.normals @ rot.T,
+                   normals=None if scan.normals is None else np.einsum("ij,nj->ni", rot, scan.normals),
                    vertices=None if scan.vertices is None else transform_points(m, scan.vertices))
 
 
@@ -98,12 +103,249 @@ def _as_config(config) -> PipelineConfig:
     raise TypeError(f"config must be a PipelineConfig, dict or path, not {type(config).__name__}")
 
 
+METHODS = ("ours", "palazzolo", "taneja", "ransac-inliers", "gt-transforms")
+
+
+def load_gt_transforms(source) -> list[np.ndarray]:
+    """Ground-truth transforms (reference -> rescan) from a result.json path (its moved objects'
+    ``transform``, else its ``transforms`` list), a dict of that schema, or a list of 4x4."""
+    import json
+    if source is None:
+        raise InputError("gt-transforms: the method needs the ground-truth transforms (--gt-transforms)",
+                         "missing_gt_transforms")
+    if isinstance(source, (str, Path)):
+        p = Path(source)
+        if p.is_dir():
+            p = p / "result.json"
+        if not p.is_file():
+            raise InputError(f"gt-transforms: file not found: {p}", "missing_file")
+        try:
+            source = json.loads(p.read_text())
+        except json.JSONDecodeError as exc:
+            raise InputError(f"gt-transforms: {p.name} is not valid JSON ({exc})", "bad_transform") from None
+    if isinstance(source, dict):
+        mats = [o["transform"] for o in source.get("objects", []) if o.get("transform") is not None]
+        if not mats:
+            mats = [t["matrix"] for t in source.get("transforms", [])]
+        source = mats
+    out = [np.asarray(m, dtype=float) for m in source]
+    for m in out:
+        if m.shape != (4, 4) or not np.isfinite(m).all():
+            raise InputError("gt-transforms: every transform must be a finite 4x4 matrix", "bad_transform")
+    return out
+
+
+class _Run:
+    """The stages of one pair, each computed once and shared by the methods that need it."""
+
+    def __init__(self, reference, rescan, poses, cfg: PipelineConfig, prog: "_Progress", rescan_to_reference):
+        self.cfg, self.prog = cfg, prog
+        self.stage_time: dict[str, float] = {}
+        t0 = time.perf_counter()
+        prog.stage("load")
+        self.ref = reference if isinstance(reference, Scan) else load_scan(reference, cfg.input, "reference")
+        prog.report(0.5)
+        res = rescan if isinstance(rescan, Scan) else load_scan(rescan, cfg.input, "rescan")
+        if rescan_to_reference is not None:
+            m = (rescan_to_reference if isinstance(rescan_to_reference, np.ndarray)
+                 else load_transform(rescan_to_reference))
+            res = transform_scan(res, m)
+        self.res = res
+        t1 = time.perf_counter()
+        self.stage_time["load"] = t1 - t0
+        prog.stage("views")
+        if poses is None:
+            self.cameras = generate_views(self.ref.points, cfg.views)
+            self.pose_source = "generated"
+        else:
+            cams = poses if isinstance(poses, list) else load_poses(poses)
+            self.cameras = [c.scaled(cfg.views.render_scale) for c in cams]
+            self.pose_source = "given"
+        self.stage_time["views"] = time.perf_counter() - t1
+        self._cache: dict = {}
+
+    def _once(self, name, fn):
+        if name not in self._cache:
+            self.prog.stage(name.split(":")[0])
+            t0 = time.perf_counter()
+            self._cache[name] = fn()
+            self.stage_time[name] = time.perf_counter() - t0
+        return self._cache[name]
+
+    def initial(self):
+        def render():
+            det, ref, res, prog = self.cfg.detection, self.ref, self.res, self.prog
+            d_s = render_depths(ref, self.cameras, det.splat_radius_factor * ref.spacing,
+                                lambda f: prog.report(0.5 * f))
+            if not any(np.isfinite(d).any() for d in d_s):
+                raise InputError(f"poses: none of the {len(self.cameras)} views sees the reference scan",
+                                 "poses_see_nothing")
+            d_r = render_depths(res, self.cameras, det.splat_radius_factor * res.spacing,
+                                lambda f: prog.report(0.5 + 0.5 * f))
+            return d_s, d_r
+
+        depths = self._once("render", render)
+
+        def detect():
+            initial = detect_initial_changes(self.ref, self.res, self.cameras, self.cfg.detection,
+                                             self.prog.report, depths=depths)
+            if initial.valid_pixels == 0:
+                raise InputError("poses: no view sees both scans (the scans do not overlap in any view)",
+                                 "poses_see_nothing")
+            return initial
+
+        return self._once("detect", detect)
+
+    def supervoxels(self):
+        def run():
+            ref, res, cfg = self.ref, self.res, self.cfg
+            a = compute_supervoxels(ref.points, ref.colors, ref.normals, cfg.supervoxels, ref.spacing)
+            self.prog.report(0.5)
+            return a, compute_supervoxels(res.points, res.colors, res.normals, cfg.supervoxels, res.spacing)
+        return self._once("supervoxels", run)
+
+    def descriptors(self):
+        def run():
+            cfg, initial = self.cfg, self.initial()
+            descriptor = get_descriptor(cfg.descriptor)
+            eyes = np.array([c.center for c in self.cameras])
+            thinned = [thin_points(scan.points, scan.colors, cfg.descriptor.voxel_size) for scan in (self.ref, self.res)]
+            if hasattr(descriptor, "with_frame"):  # descriptors with room-normalised inputs share one frame
+                descriptor = descriptor.with_frame(thinned[0][0], thinned[1][0])
+            all_det = np.concatenate([initial.reference_points, initial.rescan_points])
+            sides = []
+            for k, (pts, cols) in enumerate(thinned):
+                normals = oriented_normals(pts, cfg.descriptor.normal_radius, eyes)
+                desc = descriptor.describe(pts, cols, normals)
+                if cfg.registration.match_region == "detections":
+                    keep = np.zeros(len(pts), dtype=bool)
+                    if len(all_det):
+                        d, _ = cKDTree(all_det).query(pts, distance_upper_bound=cfg.registration.region_radius)
+                        keep = np.isfinite(d)
+                    pts, desc = pts[keep], desc[keep]
+                sides.append((pts, desc))
+                self.prog.report(0.5 * (k + 1))
+            return sides
+        return self._once("descriptors", run)
+
+    def registration(self):
+        def run():
+            sides = self.descriptors()
+            return dominant_transforms(sides[0][0], sides[0][1], sides[1][0], sides[1][1], self.cfg.registration)
+        return self._once("registration", run)
+
+    def optimized(self, transforms: list[RigidTransform], key: str):
+        def run():
+            (sv_ref, sv_res), initial = self.supervoxels(), self.initial()
+            ref, res = self.ref, self.res
+            g_ref = SideGraph(ref.points, sv_ref.labels, sv_ref.edges, initial.reference_changed, cKDTree(res.points))
+            g_res = SideGraph(res.points, sv_res.labels, sv_res.edges, initial.rescan_changed, cKDTree(ref.points))
+            lab_ref, lab_res = optimize(g_ref, g_res, [t.matrix for t in transforms], self.cfg.optimization)
+            return lab_ref.changed[sv_ref.labels], lab_res.changed[sv_res.labels]
+        return self._once(key, run)
+
+    def objects(self, changed: tuple[np.ndarray, np.ndarray], mats: list[np.ndarray], key: str):
+        ref, res = self.ref, self.res
+        return self._once(key, lambda: extract_objects(ref.points, ref.colors, changed[0], res.points, res.colors,
+                                                       changed[1], mats, self.cfg.objects))
+
+    def method(self, name: str, gt_transforms=None) -> tuple[list, list[RigidTransform], dict, list[str]]:
+        """(objects, transforms, match stats, stages used) of one method."""
+        from . import baselines
+        initial = self.initial()
+        stats: dict = {}
+        if name == "palazzolo":
+            changed = (initial.reference_changed, initial.rescan_changed)
+            return self.objects(changed, [], "objects:palazzolo"), [], stats, ["render", "detect", "objects:palazzolo"]
+        if name == "taneja":
+            changed = self._once("taneja", lambda: baselines.taneja_labels(self.ref, self.res, initial))
+            return (self.objects(changed, [], "objects:taneja"), [], stats,
+                    ["render", "detect", "taneja", "objects:taneja"])
+        if name == "gt-transforms":
+            transforms = [RigidTransform(m, 0) for m in load_gt_transforms(gt_transforms)]
+            used = ["render", "detect", "supervoxels"]
+        else:
+            transforms, stats = self.registration()
+            used = ["render", "detect", "descriptors", "registration"]
+        if name == "ransac-inliers":
+            changed = self._once("ransac-inliers", lambda: baselines.ransac_inlier_labels(
+                self.ref, self.res, self.descriptors(), transforms, self.cfg.descriptor.voxel_size))
+            mats = [t.matrix for t in transforms]
+            return (self.objects(changed, mats, "objects:ransac-inliers"), transforms, stats,
+                    used + ["ransac-inliers", "objects:ransac-inliers"])
+        if name not in ("ours", "gt-transforms"):
+            raise InputError(f"method: unknown method {name!r} (one of {', '.join(METHODS)})", "bad_config")
+        changed = self.optimized(transforms, f"optimization:{name}")
+        objs = self.objects(changed, [t.matrix for t in transforms], f"objects:{name}")
+        if name == "ours":
+            used.insert(2, "supervoxels")
+        return objs, transforms, stats, used + [f"optimization:{name}", f"objects:{name}"]
+
+
+def run_methods(reference: str | Path | Scan, rescan: str | Path | Scan, methods: list[str],
+                poses: str | Path | list[Camera] | None = None,
+                config: PipelineConfig | dict | str | Path | None = None,
+                progress: ProgressFn | None = None,
+                rescan_to_reference: str | Path | np.ndarray | None = None,
+                gt_transforms=None, keep_stages: bool = False) -> dict[str, ChangeResult]:
+    """Several methods on one pair, each shared stage computed once (the benchmark). Each
+    result's ``timings_s`` holds the stages that method needs and their sum as ``total``, as if
+    it had run alone."""
+    for m in methods:
+        if m not in METHODS:
+            raise InputError(f"method: unknown method {m!r} (one of {', '.join(METHODS)})", "bad_config")
+    cfg = _as_config(config)
+    prog = _Progress(progress)
+    run = _Run(reference, rescan, poses, cfg, prog, rescan_to_reference)
+    base = {k: run.stage_time[k] for k in ("load", "views")}
+    outputs = {m: run.method(m, gt_transforms) for m in methods}
+    prog.finish()
+    initial = run.initial()
+    ref, res = run.ref, run.res
+    results = {}
+    for m, (objects, transforms, match_stats, used) in outputs.items():
+        timings = dict(base)
+        for key in used:
+            stage = key.split(":")[0]
+            timings[stage] = timings.get(stage, 0.0) + run.stage_time.get(key, 0.0)
+        timings["total"] = sum(timings.values())
+        inputs = {"reference": {"kind": ref.kind, "points": ref.num_points},
+                  "rescan": {"kind": res.kind, "points": res.num_points},
+                  "views": len(run.cameras), "poses": run.pose_source, "coverage": round(initial.coverage, 4),
+                  "threshold_m": round(initial.threshold, 4),
+                  "initial_points": {"reference": int(len(initial.reference_points)),
+                                     "rescan": int(len(initial.rescan_points))},
+                  **match_stats}
+        stages = {}
+        if keep_stages:
+            stages = {"initial_reference": (initial.reference_points, None),
+                      "initial_rescan": (initial.rescan_points, None)}
+            if "supervoxels" in run._cache:
+                sv_ref, sv_res = run.supervoxels()
+                inputs["supervoxels"] = {"reference": sv_ref.count, "rescan": sv_res.count}
+                key = f"optimization:{m}"
+                if key in run._cache:
+                    ref_changed, res_changed = run._cache[key]
+                    stages["supervoxels_reference"] = (ref.points, {"supervoxel": sv_ref.labels,
+                                                                    "changed": ref_changed.astype(np.int32)})
+                    stages["supervoxels_rescan"] = (res.points, {"supervoxel": sv_res.labels,
+                                                                 "changed": res_changed.astype(np.int32)})
+        elif "supervoxels" in run._cache:
+            sv_ref, sv_res = run.supervoxels()
+            inputs["supervoxels"] = {"reference": sv_ref.count, "rescan": sv_res.count}
+        results[m] = ChangeResult(objects=objects, transforms=transforms, timings_s=timings,
+                                  config=cfg.model_dump(mode="json"), inputs=inputs,
+                                  reference_points=ref.points, rescan_points=res.points,
+                                  reference_colors=ref.colors, rescan_colors=res.colors, method=m, stages=stages)
+    return results
+
+
 def detect_changes(reference: str | Path | Scan, rescan: str | Path | Scan,
                    poses: str | Path | list[Camera] | None = None,
                    config: PipelineConfig | dict | str | Path | None = None,
                    progress: ProgressFn | None = None,
                    rescan_to_reference: str | Path | np.ndarray | None = None,
-                   keep_stages: bool = False) -> ChangeResult:
+                   keep_stages: bool = False, method: str = "ours", gt_transforms=None) -> ChangeResult:
     """Detect moved, added and removed objects between two scans of one scene.
 
     Parameters
@@ -114,101 +356,12 @@ def detect_changes(reference: str | Path | Scan, rescan: str | Path | Scan,
     progress : ``progress(stage, overall_fraction)``.
     rescan_to_reference : 4x4 applied to the rescan first (file or array).
     keep_stages : keep intermediate results for ``ChangeResult.write(debug=True)``.
+    method : ``ours`` (default), or a baseline of the paper (``pipeline/baselines.py``):
+        ``palazzolo`` (step 1 only), ``taneja`` (step 1 + voxel graph cut with a colour term),
+        ``ransac-inliers`` (the RANSAC inlier sets as objects), ``gt-transforms`` (ours with the
+        ground-truth transforms instead of RANSAC's: the upper bound).
+    gt_transforms : for ``gt-transforms``: a ground-truth result.json (path or dict) or 4x4 list.
     """
-    cfg = _as_config(config)
-    prog = _Progress(progress)
-
-    prog.stage("load")
-    ref = reference if isinstance(reference, Scan) else load_scan(reference, cfg.input, "reference")
-    prog.report(0.5)
-    res = rescan if isinstance(rescan, Scan) else load_scan(rescan, cfg.input, "rescan")
-    if rescan_to_reference is not None:
-        m = rescan_to_reference if isinstance(rescan_to_reference, np.ndarray) else load_transform(rescan_to_reference)
-        res = transform_scan(res, m)
-
-    prog.stage("views")
-    if poses is None:
-        cameras = generate_views(ref.points, cfg.views)
-        pose_source = "generated"
-    else:
-        cameras = poses if isinstance(poses, list) else load_poses(poses)
-        cameras = [c.scaled(cfg.views.render_scale) for c in cameras]
-        pose_source = "given"
-
-    prog.stage("render")
-    det = cfg.detection
-    d_s = render_depths(ref, cameras, det.splat_radius_factor * ref.spacing, lambda f: prog.report(0.5 * f))
-    if not any(np.isfinite(d).any() for d in d_s):
-        raise InputError(f"poses: none of the {len(cameras)} views sees the reference scan", "poses_see_nothing")
-    d_r = render_depths(res, cameras, det.splat_radius_factor * res.spacing, lambda f: prog.report(0.5 + 0.5 * f))
-
-    prog.stage("detect")
-    initial = detect_initial_changes(ref, res, cameras, det, prog.report, depths=(d_s, d_r))
-    if initial.valid_pixels == 0:
-        raise InputError("poses: no view sees both scans (the scans do not overlap in any view)",
-                         "poses_see_nothing")
-
-    prog.stage("supervoxels")
-    sv_ref = compute_supervoxels(ref.points, ref.colors, ref.normals, cfg.supervoxels, ref.spacing)
-    prog.report(0.5)
-    sv_res = compute_supervoxels(res.points, res.colors, res.normals, cfg.supervoxels, res.spacing)
-
-    prog.stage("descriptors")
-    descriptor = get_descriptor(cfg.descriptor)
-    eyes = np.array([c.center for c in cameras])
-    thinned = [thin_points(scan.points, scan.colors, cfg.descriptor.voxel_size) for scan in (ref, res)]
-    if hasattr(descriptor, "with_frame"):  # descriptors with room-normalised inputs share one frame
-        descriptor = descriptor.with_frame(thinned[0][0], thinned[1][0])
-    all_det = np.concatenate([initial.reference_points, initial.rescan_points])
-    sides = []
-    for k, (pts, cols) in enumerate(thinned):
-        normals = oriented_normals(pts, cfg.descriptor.normal_radius, eyes)
-        desc = descriptor.describe(pts, cols, normals)
-        if cfg.registration.match_region == "detections":
-            keep = np.zeros(len(pts), dtype=bool)
-            if len(all_det):
-                d, _ = cKDTree(all_det).query(pts, distance_upper_bound=cfg.registration.region_radius)
-                keep = np.isfinite(d)
-            pts, desc = pts[keep], desc[keep]
-        sides.append((pts, desc))
-        prog.report(0.5 * (k + 1))
-
-    prog.stage("registration")
-    transforms, match_stats = dominant_transforms(sides[0][0], sides[0][1], sides[1][0], sides[1][1],
-                                                  cfg.registration)
-
-    prog.stage("optimization")
-    g_ref = SideGraph(ref.points, sv_ref.labels, sv_ref.edges, initial.reference_changed, cKDTree(res.points))
-    g_res = SideGraph(res.points, sv_res.labels, sv_res.edges, initial.rescan_changed, cKDTree(ref.points))
-    mats = [t.matrix for t in transforms]
-    lab_ref, lab_res = optimize(g_ref, g_res, mats, cfg.optimization)
-    ref_changed = lab_ref.changed[sv_ref.labels]
-    res_changed = lab_res.changed[sv_res.labels]
-
-    prog.stage("objects")
-    objects = extract_objects(ref.points, ref.colors, ref_changed, res.points, res.colors, res_changed,
-                              mats, cfg.objects)
-    timings = prog.finish()
-
-    stages = {}
-    if keep_stages:
-        stages = {
-            "initial_reference": (initial.reference_points, None),
-            "initial_rescan": (initial.rescan_points, None),
-            "supervoxels_reference": (ref.points, {"supervoxel": sv_ref.labels,
-                                                   "changed": ref_changed.astype(np.int32)}),
-            "supervoxels_rescan": (res.points, {"supervoxel": sv_res.labels,
-                                                "changed": res_changed.astype(np.int32)}),
-        }
-    inputs = {"reference": {"kind": ref.kind, "points": ref.num_points},
-              "rescan": {"kind": res.kind, "points": res.num_points},
-              "views": len(cameras), "poses": pose_source, "coverage": round(initial.coverage, 4),
-              "threshold_m": round(initial.threshold, 4),
-              "initial_points": {"reference": int(len(initial.reference_points)),
-                                 "rescan": int(len(initial.rescan_points))},
-              "supervoxels": {"reference": sv_ref.count, "rescan": sv_res.count},
-              **match_stats}
-    return ChangeResult(objects=objects, transforms=transforms, timings_s=timings,
-                        config=cfg.model_dump(mode="json"), inputs=inputs,
-                        reference_points=ref.points, rescan_points=res.points,
-                        reference_colors=ref.colors, rescan_colors=res.colors, stages=stages)
+    return run_methods(reference, rescan, [method], poses=poses, config=config, progress=progress,
+                       rescan_to_reference=rescan_to_reference, gt_transforms=gt_transforms,
+                       keep_stages=keep_stages)[method]

@@ -17,20 +17,27 @@ after the optional alignment): ``T @ [p, 1]`` is where a reference point p went.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import faiss
 import numpy as np
 
 from .config import RegistrationConfig
+from .io import transform_points
 
 
 @dataclass(frozen=True)
 class RigidTransform:
-    """A 4x4 transform (reference -> rescan) with the RANSAC inliers that support it."""
+    """A 4x4 transform (reference -> rescan) with the RANSAC inliers that support it.
+
+    ``inlier_index`` (optional): the supporting correspondences, (inliers,) indices into the
+    correspondences given to :func:`iterative_ransac`, or - from :func:`dominant_transforms` -
+    (inliers, 2) pairs (i, j) of indices into ``points_a`` / ``points_b``.
+    """
 
     matrix: np.ndarray
     inliers: int
+    inlier_index: np.ndarray | None = field(default=None, compare=False, repr=False)
 
 
 def nearest_neighbours(queries: np.ndarray, database: np.ndarray) -> np.ndarray:
@@ -115,10 +122,10 @@ def ransac_rigid(src: np.ndarray, dst: np.ndarray, inlier_distance: float, itera
                 needed = 0
             elif w > 0:
                 needed = int(np.ceil(np.log(1e-3) / np.log1p(-w ** 3)))
-    inl = np.linalg.norm(src @ best_t[:3, :3].T + best_t[:3, 3] - dst, axis=1) < inlier_distance
+    inl = np.linalg.norm(transform_points(best_t, src) - dst, axis=1) < inlier_distance
     if inl.sum() >= 3:
         refit = kabsch(src[inl], dst[inl])
-        inl2 = np.linalg.norm(src @ refit[:3, :3].T + refit[:3, 3] - dst, axis=1) < inlier_distance
+        inl2 = np.linalg.norm(transform_points(refit, src) - dst, axis=1) < inlier_distance
         if inl2.sum() >= inl.sum():
             best_t, inl = refit, inl2
     return best_t, inl
@@ -138,7 +145,7 @@ def iterative_ransac(src: np.ndarray, dst: np.ndarray,
                               config.ransac_iterations, rng)
         if inl.sum() < config.min_inliers:
             break
-        found.append(RigidTransform(t, int(inl.sum())))
+        found.append(RigidTransform(t, int(inl.sum()), remaining[inl]))
         remaining = remaining[~inl]
     found.sort(key=lambda r: -r.inliers)
     return found[:config.top_k]
@@ -153,4 +160,5 @@ def dominant_transforms(points_a: np.ndarray, desc_a: np.ndarray, points_b: np.n
     n_matches = len(pairs)
     pairs = static_filter(points_a, points_b, pairs, config.static_distance)
     transforms = iterative_ransac(points_a[pairs[:, 0]], points_b[pairs[:, 1]], config) if len(pairs) else []
+    transforms = [replace(t, inlier_index=pairs[t.inlier_index]) for t in transforms]
     return transforms, {"matches": n_matches, "non_static_matches": int(len(pairs))}

@@ -52,7 +52,7 @@ def pixel_rays(cam: Camera) -> np.ndarray:
     d = np.stack([(u.ravel() - cam.cx) / cam.fx, (v.ravel() - cam.cy) / cam.fy,
                   np.ones(u.size)], axis=1)
     c2w = cam.camera_to_world
-    dirs = d @ c2w[:3, :3].T
+    dirs = np.einsum("ij,nj->ni", c2w[:3, :3], d)
     origins = np.broadcast_to(c2w[:3, 3], dirs.shape)
     return np.concatenate([origins, dirs], axis=1).astype(np.float32)
 

@@ -28,6 +28,7 @@ from scipy.spatial import cKDTree
 
 from .config import ViewsConfig
 from .errors import InputError
+from .io import transform_points
 
 _OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
 
@@ -228,8 +229,7 @@ def generate_views(points: np.ndarray, config: ViewsConfig | None = None) -> lis
 
 def project(points: np.ndarray, cam: Camera):
     """Project (N, 3) world points: returns u, v (px, float), z (m, along the optical axis)."""
-    w2c = np.linalg.inv(cam.camera_to_world)
-    pc = points @ w2c[:3, :3].T + w2c[:3, 3]
+    pc = transform_points(np.linalg.inv(cam.camera_to_world), points)
     z = pc[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         u = cam.fx * pc[:, 0] / z + cam.cx
@@ -246,5 +246,4 @@ def backproject(depth: np.ndarray, cam: Camera, mask: np.ndarray | None = None) 
     v, u = np.nonzero(mask)
     d = depth[v, u]
     pc = np.stack([(u - cam.cx) / cam.fx * d, (v - cam.cy) / cam.fy * d, d], axis=1)
-    c2w = cam.camera_to_world
-    return pc @ c2w[:3, :3].T + c2w[:3, 3]
+    return transform_points(cam.camera_to_world, pc)
