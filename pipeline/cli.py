@@ -96,7 +96,8 @@ def _cmd_detect(args) -> int:
 
     try:
         result = detect_changes(args.reference, args.rescan, poses=args.poses, config=cfg, progress=progress,
-                                rescan_to_reference=args.rescan_to_reference, keep_stages=args.debug)
+                                rescan_to_reference=args.rescan_to_reference, keep_stages=args.debug,
+                                method=args.method, gt_transforms=args.gt_transforms)
     finally:
         bar.close()
     out = result.write(args.out, debug=args.debug)
@@ -175,6 +176,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--config", help="JSON configuration (see `ocm config`)")
     d.add_argument("--descriptor", choices=["fpfh", "dgcnn"], help="override descriptor.name")
     d.add_argument("--optimizer", choices=["graphcut", "cutpursuit"], help="override optimization.method")
+    d.add_argument("--method", default="ours",
+                   choices=["ours", "palazzolo", "taneja", "ransac-inliers", "gt-transforms"],
+                   help="ours (default) or a baseline of the paper (see pipeline/baselines.py)")
+    d.add_argument("--gt-transforms", help="for --method gt-transforms: the ground-truth result.json")
     d.add_argument("--out", required=True, help="result folder")
     d.add_argument("--debug", action="store_true", help="also write every stage's results under OUT/stages/")
     d.add_argument("--quiet", action="store_true", help="no progress bar, no table")

@@ -89,30 +89,51 @@ def kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return out
 
 
+def _count_inliers(ts: np.ndarray, src32: np.ndarray, dst32: np.ndarray, d2: np.float32) -> np.ndarray:
+    """(m,) inliers of m hypotheses (m, 4, 4) over correspondences (K, 3): one GEMM for all,
+    resid[k, i] = R_i src_k + t_i - dst_k."""
+    k, m = len(src32), len(ts)
+    rot = ts[:, :3, :3].transpose(2, 0, 1).reshape(3, 3 * m).astype(np.float32)
+    resid = (src32 @ rot).reshape(k, m, 3)
+    resid += ts[None, :, :3, 3].astype(np.float32)
+    resid -= dst32[:, None, :]
+    return (np.einsum("kmi,kmi->km", resid, resid) < d2).sum(axis=0)
+
+
+def _triples(k: int, m: int, rng: np.random.Generator) -> np.ndarray:
+    """(m, 3) random index triples of distinct indices in [0, k)."""
+    out = rng.integers(0, k, size=(m, 3))
+    bad = (out[:, 0] == out[:, 1]) | (out[:, 0] == out[:, 2]) | (out[:, 1] == out[:, 2])
+    while bad.any():
+        out[bad] = rng.integers(0, k, size=(int(bad.sum()), 3))
+        bad = (out[:, 0] == out[:, 1]) | (out[:, 0] == out[:, 2]) | (out[:, 1] == out[:, 2])
+    return out
+
+
 def ransac_rigid(src: np.ndarray, dst: np.ndarray, inlier_distance: float, iterations: int,
-                 rng: np.random.Generator, batch: int = 500) -> tuple[np.ndarray, np.ndarray]:
+                 rng: np.random.Generator, batch: int = 500, preview: int = 1024) -> tuple[np.ndarray, np.ndarray]:
     """One RANSAC fit over correspondences src[i] <-> dst[i] ((K, 3) each, K >= 3).
 
-    At most ``iterations`` hypotheses, fewer once the best inlier ratio w makes
-    log(0.001) / log(1 - w^3) samples enough.
-
-    Returns the 4x4 transform refitted on its inliers and the (K,) inlier mask.
+    Hypotheses come from 3-point Kabsch fits, ``batch`` at a time. With more than
+    ``preview`` correspondences, each batch is first scored on a fixed random subset of
+    ``preview`` of them and only its best 3 are scored on all. At most ``iterations``
+    hypotheses, fewer once the best inlier ratio w makes log(0.001) / log(1 - w^3) samples
+    enough. Returns the 4x4 transform refitted on its inliers and the (K,) inlier mask.
     """
     k = len(src)
     best_count, best_t = -1, np.eye(4)
     done, needed = 0, iterations
     src32, dst32, d2 = src.astype(np.float32), dst.astype(np.float32), np.float32(inlier_distance ** 2)
+    sub = rng.choice(k, preview, replace=False) if k > preview else None
     while done < min(iterations, needed):
-        m = min(batch, iterations - done, max(1, 3_000_000 // k))
+        m = min(batch, iterations - done)
         done += m
-        samples = np.stack([rng.choice(k, 3, replace=False) for _ in range(m)])
+        samples = _triples(k, m, rng)
         ts = kabsch(src[samples], dst[samples])                     # (m, 4, 4)
-        # one GEMM for all hypotheses: resid[k, i] = R_i src_k + t_i - dst_k
-        rot = ts[:, :3, :3].transpose(2, 0, 1).reshape(3, 3 * m).astype(np.float32)
-        resid = (src32 @ rot).reshape(k, m, 3)
-        resid += ts[None, :, :3, 3].astype(np.float32)
-        resid -= dst32[:, None, :]
-        counts = (np.einsum("kmi,kmi->km", resid, resid) < d2).sum(axis=0)
+        if sub is not None:
+            top = np.argsort(_count_inliers(ts, src32[sub], dst32[sub], d2))[-3:]
+            ts = ts[top]
+        counts = _count_inliers(ts, src32, dst32, d2)
         j = int(np.argmax(counts))
         if counts[j] > best_count:
             best_count, best_t = int(counts[j]), ts[j]
