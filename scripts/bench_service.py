@@ -2,8 +2,8 @@
 
     python scripts/bench_service.py [--jobs 20] [--concurrency 2] [--sample DIR]
 
-Without --sample, a small synthetic pair (pipeline.synth: 3x3 m room, two objects, point
-clouds, six views) and the tests' fast config are used. Starts Redis if none answers, one
+Without --sample, a small synthetic pair (pipeline.synth: 3x3 m room, one object moved and
+one added, point clouds, six views) and the tests' fast config are used. Starts Redis if none answers, one
 worker with --concurrency pool processes and the API; prints one JSON line.
 """
 
@@ -21,9 +21,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from service_stack import Stack  # noqa: E402
 
-FAST_CONFIG = {"input": {"sample_spacing": 0.05}, "descriptor": {"voxel_size": 0.1, "fpfh_radius": 0.3,
-               "normal_radius": 0.15}, "registration": {"ransac_iterations": 200, "max_rounds": 5},
-               "supervoxels": {"seed_resolution": 0.2}}
+FAST_CONFIG = {"input": {"sample_spacing": 0.03}, "descriptor": {"voxel_size": 0.06}}
 
 
 def main(argv=None) -> int:
@@ -42,7 +40,7 @@ def main(argv=None) -> int:
             from pipeline.synth import SynthConfig, make_pair, write_pair
 
             sample, config = Path(tmp) / "pair", FAST_CONFIG
-            write_pair(make_pair(1, SynthConfig(room_size=(3.0, 3.0), num_objects=2, num_moved=1, num_added=0,
+            write_pair(make_pair(1, SynthConfig(room_size=(3.0, 3.0), num_objects=2, num_moved=1, num_added=1,
                                                 num_removed=0, holes=0, point_cloud=True, sample_spacing=0.03,
                                                 num_views=6)), sample)
         with Stack(concurrency=args.concurrency) as stack:

@@ -152,6 +152,11 @@ async def parse_job_upload(request: Request, staging: Path, max_bytes: int) -> P
     boundary = opts.get(b"boundary")
     if not boundary:
         raise Problem(400, "multipart/form-data without a boundary.", "bad_request")
+    declared = request.headers.get("content-length")
+    ceiling = len(FILE_FIELDS) * max_bytes + sum(TEXT_FIELDS.values()) + (1 << 20)
+    if declared and declared.isdigit() and int(declared) > ceiling:  # cannot fit: refuse before reading
+        raise Problem(413, f"The request ({declared} bytes) exceeds what the upload limit of {max_bytes} bytes "
+                      "per file allows.", "file_too_large", max_bytes=max_bytes)
     col = _Collector(staging, max_bytes)
     callbacks = {k: getattr(col, k) for k in ("on_part_begin", "on_part_data", "on_part_end", "on_header_field",
                                               "on_header_value", "on_header_end", "on_headers_finished")}

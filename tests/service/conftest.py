@@ -3,7 +3,9 @@ PostgreSQL at 127.0.0.1:5432 (override with OCM_TEST_REDIS_URL / OCM_TEST_POSTGR
 
 from __future__ import annotations
 
+import atexit
 import json
+import shutil
 import subprocess
 import uuid
 from pathlib import Path
@@ -13,7 +15,9 @@ import tempfile
 
 from hypothesis.configuration import set_hypothesis_home_dir
 
-set_hypothesis_home_dir(tempfile.mkdtemp(prefix="ocm-hypothesis-"))  # keep .hypothesis/ out of the work tree
+_HYPOTHESIS_HOME = tempfile.mkdtemp(prefix="ocm-hypothesis-")
+set_hypothesis_home_dir(_HYPOTHESIS_HOME)  # keep .hypothesis/ out of the work tree
+atexit.register(shutil.rmtree, _HYPOTHESIS_HOME, True)
 
 from svc_harness import FAST_CONFIG, PG_ADMIN_URL, PY, REDIS_URL, ROOT, SYNTH, Deployment
 

@@ -26,14 +26,13 @@ PY = sys.executable
 REDIS_URL = os.environ.get("OCM_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
 PG_ADMIN_URL = os.environ.get("OCM_TEST_POSTGRES_URL", "postgresql://postgres@127.0.0.1:5432/test")
 
-# Small, fast pipeline settings for the tiny synthetic scenes of the tests (a few seconds a job).
+# Small, fast pipeline settings for the tiny synthetic scene of the tests (a few seconds a job; the
+# scene has one moved and one added object, and this config finds objects in it).
 FAST_CONFIG = {
-    "input": {"sample_spacing": 0.05},
-    "descriptor": {"voxel_size": 0.1, "fpfh_radius": 0.3, "normal_radius": 0.15},
-    "registration": {"ransac_iterations": 200, "max_rounds": 5},
-    "supervoxels": {"seed_resolution": 0.2},
+    "input": {"sample_spacing": 0.03},
+    "descriptor": {"voxel_size": 0.06},
 }
-SYNTH = dict(room_size=(3.0, 3.0), num_objects=2, num_moved=1, num_added=0, num_removed=0, holes=0,
+SYNTH = dict(room_size=(3.0, 3.0), num_objects=2, num_moved=1, num_added=1, num_removed=0, holes=0,
              point_cloud=True, sample_spacing=0.03, num_views=6)
 
 
