@@ -5,7 +5,8 @@
    (the released code's check compares an index with itself and never filters).
 2. Static filter: matches whose endpoints are closer than ``static_distance`` (m) are
    static background and dropped.
-3. Iterative RANSAC: fit a rigid transform (3-point samples, Kabsch), remove its inliers
+3. Iterative RANSAC: fit a rigid transform (3-point samples, half of them spatially
+   local, Kabsch), remove its inliers
    (residual below ``inlier_distance``), repeat. The loop stops when fewer than 3 matches
    remain, when the best model of a round has fewer than ``min_inliers`` inliers, or after
    ``max_rounds`` rounds: it always ends.
@@ -21,6 +22,7 @@ from dataclasses import dataclass, field, replace
 
 import faiss
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .config import RegistrationConfig
 from .io import transform_points
@@ -100,9 +102,17 @@ def _count_inliers(ts: np.ndarray, src32: np.ndarray, dst32: np.ndarray, d2: np.
     return (np.einsum("kmi,kmi->km", resid, resid) < d2).sum(axis=0)
 
 
-def _triples(k: int, m: int, rng: np.random.Generator) -> np.ndarray:
-    """(m, 3) random index triples of distinct indices in [0, k)."""
+def _triples(k: int, m: int, rng: np.random.Generator, neighbours: np.ndarray | None = None) -> np.ndarray:
+    """(m, 3) random index triples of distinct indices in [0, k). With ``neighbours`` (K, n)
+    (each correspondence's nearest correspondences in source space), half of the triples
+    are local: a random first index and two of its neighbours (NAPSAC-style sampling; an
+    object's correct matches lie close together, so local triples are far more often all
+    inliers when the object holds only a few percent of the matches)."""
     out = rng.integers(0, k, size=(m, 3))
+    if neighbours is not None and neighbours.shape[1] >= 2:
+        half = m // 2
+        cols = np.argsort(rng.random((half, neighbours.shape[1])), axis=1)[:, :2]
+        out[:half, 1:] = np.take_along_axis(neighbours[out[:half, 0]], cols, axis=1)
     bad = (out[:, 0] == out[:, 1]) | (out[:, 0] == out[:, 2]) | (out[:, 1] == out[:, 2])
     while bad.any():
         out[bad] = rng.integers(0, k, size=(int(bad.sum()), 3))
@@ -114,7 +124,8 @@ def ransac_rigid(src: np.ndarray, dst: np.ndarray, inlier_distance: float, itera
                  rng: np.random.Generator, batch: int = 500, preview: int = 1024) -> tuple[np.ndarray, np.ndarray]:
     """One RANSAC fit over correspondences src[i] <-> dst[i] ((K, 3) each, K >= 3).
 
-    Hypotheses come from 3-point Kabsch fits, ``batch`` at a time. With more than
+    Hypotheses come from 3-point Kabsch fits, ``batch`` at a time, half of them from
+    spatially local triples (see :func:`_triples`). With more than
     ``preview`` correspondences, each batch is first scored on a fixed random subset of
     ``preview`` of them and only its best 3 are scored on all. At most ``iterations``
     hypotheses, fewer once the best inlier ratio w makes log(0.001) / log(1 - w^3) samples
@@ -125,10 +136,14 @@ def ransac_rigid(src: np.ndarray, dst: np.ndarray, inlier_distance: float, itera
     done, needed = 0, iterations
     src32, dst32, d2 = src.astype(np.float32), dst.astype(np.float32), np.float32(inlier_distance ** 2)
     sub = rng.choice(k, preview, replace=False) if k > preview else None
+    neighbours = None
+    if k > 8:
+        _, neighbours = cKDTree(src).query(src, k=min(33, k))
+        neighbours = neighbours[:, 1:]
     while done < min(iterations, needed):
         m = min(batch, iterations - done)
         done += m
-        samples = _triples(k, m, rng)
+        samples = _triples(k, m, rng, neighbours)
         ts = kabsch(src[samples], dst[samples])                     # (m, 4, 4)
         if sub is not None:
             top = np.argsort(_count_inliers(ts, src32[sub], dst32[sub], d2))[-3:]
