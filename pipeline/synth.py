@@ -66,7 +66,7 @@ CATEGORIES = ("table", "chair", "shelf", "box", "cabinet")
 _CATEGORY_WEIGHTS = np.array([0.25, 0.25, 0.15, 0.2, 0.15])
 
 Side = Literal["reference", "rescan"]
-Change = Literal["static", "moved", "added", "removed"]
+Change = Literal["static", "moved", "added", "removed", "changed"]
 
 
 class SynthConfig(BaseModel):
@@ -89,6 +89,18 @@ class SynthConfig(BaseModel):
     point_cloud: bool = Field(False, description="Write point clouds instead of meshes.")
     sample_spacing: float = Field(0.015, gt=0, description="Surface sampling spacing (m) for point clouds.")
     num_views: int = Field(80, ge=1, description="Poses in poses.json.")
+    motion: Literal["free", "in_place", "slide"] = Field(
+        "free", description="How moved objects move: 'free' (a translation in move_range in a random "
+        "direction plus a yaw in yaw_range_deg), 'in_place' (a yaw in yaw_range_deg about the object's "
+        "centre, no translation), 'slide' (a translation in move_range along the object's longer "
+        "footprint axis, no yaw: the object slides along itself).")
+    touching: bool = Field(False, description="Moved objects end up side by side, touching each other, "
+                           "in the rescan (each next to the previous one).")
+    num_deformed: int = Field(0, ge=0, le=1, description="A curtain hanging in front of a wall that is "
+                              "drawn aside (folded) in the rescan: a non-rigid change ('changed').")
+    rescan_coverage: float = Field(1.0, gt=0.2, le=1.0, description="Share of the room (in x) the rescan "
+                                   "covers; geometry beyond is missing from it. Changes happen in the "
+                                   "covered part only: what is unseen must not be reported as removed.")
 
     @model_validator(mode="after")
     def _check(self) -> "SynthConfig":
@@ -100,6 +112,8 @@ class SynthConfig(BaseModel):
             raise ValueError("yaw_range_deg must be (lo, hi) with lo <= hi")
         if min(self.room_size) < 1.0:
             raise ValueError("room_size must be at least 1 m each way")
+        if self.motion == "in_place" and max(abs(self.yaw_range_deg[0]), abs(self.yaw_range_deg[1])) == 0:
+            raise ValueError("motion='in_place' needs a non-zero yaw_range_deg")
         return self
 
 
@@ -263,6 +277,31 @@ def _furniture_parts(category: str, rng: np.random.Generator):
     return [(np.asarray(lo, float), np.asarray(hi, float)) for lo, hi in parts]
 
 
+def _curtain_mesh(width: float, z0: float, z1: float, amplitude: float, period: float, phase: float):
+    """A hanging sheet x in [-width/2, width/2], z in [z0, z1], waving in y (local frame)."""
+    V, F = _quad([-width / 2, 0.0, z0], [1, 0, 0], [0, 0, 1], width, z1 - z0, cell=0.02)
+    V = V.copy()
+    V[:, 1] = amplitude * np.sin(2 * np.pi * (V[:, 0] + width / 2) / period + phase)
+    return V, F
+
+
+def _curtain(index: int, rng, W: float, D: float) -> "SceneObject":
+    """A curtain along the wall y = D: gently waving in the reference, drawn to one side
+    (compressed to 45% of its width, deep folds) in the rescan."""
+    width, z0, z1 = rng.uniform(1.0, 1.4), 0.25, 2.1
+    ref = _curtain_mesh(width, z0, z1, 0.02, 0.3, rng.uniform(0, 2 * np.pi))
+    drawn = _curtain_mesh(0.45 * width, z0, z1, 0.1, 0.18, 0.0)
+    drawn = (drawn[0] - [0.275 * width, 0.0, 0.0], drawn[1])   # gathered at the curtain's left end
+    o = SceneObject(index, "curtain", _hsv(rng.random(), 0.5, 0.7), [])
+    o.side_meshes = {"reference": ref, "rescan": drawn}
+    o._local = _merge([ref, drawn])
+    x = rng.uniform(GAP + width / 2, W - GAP - width / 2)
+    o.reference_pose = _yaw_pose(0.0, x, D - 0.22)
+    o.rescan_pose = o.reference_pose.copy()
+    o.change = "changed"
+    return o
+
+
 @dataclass
 class SceneObject:
     """One piece of furniture and where it stands in each scan (None: absent)."""
@@ -275,6 +314,13 @@ class SceneObject:
     rescan_pose: np.ndarray | None = None
     change: Change = "static"
     _local: tuple | None = field(default=None, repr=False)
+    side_meshes: dict | None = field(default=None, repr=False)   # side -> local (V, F), non-rigid objects
+
+    def side_local_mesh(self, side: Side):
+        """(V, F) in the object's own frame as it is in ``side`` (differs only for non-rigid objects)."""
+        if self.side_meshes is not None:
+            return self.side_meshes[side]
+        return self.local_mesh()
 
     def local_mesh(self):
         """(V, F) in the object's own frame, bottom faces on the floor left out."""
@@ -294,7 +340,7 @@ class SceneObject:
         P = self.pose(side)
         if P is None:
             return None
-        V, F = self.local_mesh()
+        V, F = self.side_local_mesh(side)
         return _apply(P, V), F
 
     def mesh(self, side: Side):
@@ -366,9 +412,28 @@ def _place_free(obj: SceneObject, rng, W, D, others, tries: int = 400) -> np.nda
     return None
 
 
+def _touching_poses(prev: SceneObject, o: SceneObject, rng) -> list[np.ndarray]:
+    """Rescan poses that put ``o`` side by side with ``prev`` (same orientation, footprints
+    touching along one of prev's four sides), in random order."""
+    c, A, h = _rect(prev.rescan_pose, *prev.footprint_local())
+    lo, hi = o.footprint_local()
+    h2 = (np.asarray(hi) - np.asarray(lo)) / 2
+    c_local = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2])
+    yaw = math.atan2(A[1, 0], A[0, 0])
+    out = []
+    for k in rng.permutation(4):
+        a, sign = int(k) // 2, (1 if int(k) % 2 == 0 else -1)
+        centre = c + A[:, a] * sign * (h[a] + h2[a] + 0.005)
+        P = _yaw_pose(yaw, 0.0, 0.0)
+        P[:2, 3] = centre - P[:2, :2] @ c_local
+        out.append(P)
+    return out
+
+
 def _layout(cfg: SynthConfig, rng: np.random.Generator) -> list[SceneObject]:
     """Objects with their poses in both scans; raises RuntimeError when no layout is found."""
     W, D = cfg.room_size
+    W_seen = W * cfg.rescan_coverage          # changes happen where the rescan sees
     n_total = cfg.num_objects + cfg.num_added
     hue0 = rng.random()
     hue_perm = rng.permutation(max(n_total, 1))
@@ -381,6 +446,11 @@ def _layout(cfg: SynthConfig, rng: np.random.Generator) -> list[SceneObject]:
             objs.append(SceneObject(k, cat, color, _furniture_parts(cat, rng)))
         ref = objs[: cfg.num_objects]
         rects = []
+        extra = []
+        if cfg.num_deformed:
+            curtain = _curtain(n_total, rng, W_seen, D)
+            extra.append(curtain)
+            rects.append(_rect(curtain.reference_pose, *curtain.footprint_local()))
         for o in ref:
             P = _place_free(o, rng, W, D, rects)
             if P is None:
@@ -391,6 +461,11 @@ def _layout(cfg: SynthConfig, rng: np.random.Generator) -> list[SceneObject]:
         if not ok:
             continue
         order = rng.permutation(cfg.num_objects)
+        if cfg.rescan_coverage < 1.0:
+            order = [i for i in order if _inside(_rect(ref[i].reference_pose, *ref[i].footprint_local()),
+                                                 W_seen, D, GAP)]
+            if len(order) < cfg.num_moved + cfg.num_removed:
+                continue
         moved_idx = [int(i) for i in order[: cfg.num_moved]]
         removed_idx = [int(i) for i in order[cfg.num_moved: cfg.num_moved + cfg.num_removed]]
         for o in ref:
@@ -401,10 +476,10 @@ def _layout(cfg: SynthConfig, rng: np.random.Generator) -> list[SceneObject]:
         for i in moved_idx:
             ref[i].change = "moved"
 
-        def occupied(exclude: int, strict: bool):
+        def occupied(exclude, strict: bool):
             out = []
-            for o in objs:
-                if o.index == exclude:
+            for o in objs + extra:
+                if o.index == exclude or (isinstance(exclude, set) and o.index in exclude):
                     continue
                 for side in (("reference", "rescan") if strict else ("rescan",)):
                     P = o.pose(side)
@@ -413,40 +488,68 @@ def _layout(cfg: SynthConfig, rng: np.random.Generator) -> list[SceneObject]:
             return out
 
         pending = set(moved_idx)
+        placed: list[SceneObject] = []
         for i in moved_idx:
             o = ref[i]
             lo, hi = o.footprint_local()
             c_local = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, 0.0])
             centre = _apply(o.reference_pose, c_local[None])[0]
             new = None
+            if cfg.touching and placed:
+                # next to one of the moved objects already placed (tried last placed first)
+                for q in placed[::-1]:
+                    for strict in (True, False):
+                        others = occupied({i, q.index}, strict)
+                        for P in _touching_poses(q, o, rng):
+                            # q is left out of the gap test, but the two must not overlap
+                            if (_fits(_rect(P, lo, hi), W_seen, D, others)
+                                    and all(_separated(_rect(P, lo, hi), _rect(r.rescan_pose, *r.footprint_local()), 0.0)
+                                            for r in placed)):
+                                new = P
+                                break
+                        if new is not None:
+                            break
+                    if new is not None:
+                        break
+                if new is None:
+                    ok = False
+                    break
             for strict in (True, False):
+                if new is not None:
+                    break
                 others = occupied(i, strict)
                 for _ in range(400):
                     length = rng.uniform(*cfg.move_range)
                     ang = rng.uniform(0, 2 * math.pi)
                     yaw = math.radians(rng.uniform(*cfg.yaw_range_deg))
+                    if cfg.motion == "in_place":
+                        length = 0.0
+                    elif cfg.motion == "slide":
+                        yaw = 0.0
+                        size = np.asarray(hi) - np.asarray(lo)
+                        axis = o.reference_pose[:2, int(np.argmax(size[:2]))]
+                        ang = math.atan2(axis[1], axis[0]) + (math.pi if rng.random() < 0.5 else 0.0)
                     # rotate about the footprint centre, then translate
                     T = np.eye(4)
                     T[:3, :3] = _rotation([0, 0, 1], yaw)
                     T[:3, 3] = centre - T[:3, :3] @ centre + [length * math.cos(ang), length * math.sin(ang), 0.0]
                     P = T @ o.reference_pose
-                    if _fits(_rect(P, lo, hi), W, D, others):
+                    if _fits(_rect(P, lo, hi), W_seen, D, others):
                         new = P
                         break
-                if new is not None:
-                    break
             if new is None:
                 ok = False
                 break
             o.rescan_pose = new
             pending.discard(i)
+            placed.append(o)
         if not ok:
             continue
         for o in objs[cfg.num_objects:]:
             o.change = "added"
             P = None
             for strict in (True, False):
-                P = _place_free(o, rng, W, D, occupied(o.index, strict))
+                P = _place_free(o, rng, W_seen, D, occupied(o.index, strict))
                 if P is not None:
                     break
             if P is None:
@@ -454,7 +557,7 @@ def _layout(cfg: SynthConfig, rng: np.random.Generator) -> list[SceneObject]:
                 break
             o.rescan_pose = P
         if ok:
-            return objs
+            return objs + extra
     raise RuntimeError("could not lay out the synthetic room; use fewer objects or a larger room")
 
 
@@ -554,6 +657,8 @@ def _hole_faces(V, F, bg, n_holes: int, rng) -> np.ndarray:
 def _make_scan(room, objs, side: Side, cfg: SynthConfig, rng, M: np.ndarray) -> SynthScan:
     V, F, C, L, bg = _clean_scene(room, objs, side)
     keep = _hole_faces(V, F, bg, cfg.holes, rng)
+    if side == "rescan" and cfg.rescan_coverage < 1.0:     # a partial rescan: the far part is missing
+        keep &= V[F].mean(1)[:, 0] <= cfg.room_size[0] * cfg.rescan_coverage
     if cfg.point_cloud:
         F = F[keep]
         P, tri = _sample_surface(V, F, cfg.sample_spacing, rng)
@@ -612,7 +717,7 @@ class GTObject:
     """A changed object of the ground truth (points in the reference frame)."""
 
     id: int
-    change: Literal["moved", "added", "removed"]
+    change: Literal["moved", "added", "removed", "changed"]
     category: str
     scene_index: int
     transform: np.ndarray | None
@@ -725,12 +830,12 @@ def make_pair(seed: int, config: SynthConfig | None = None) -> SynthPair:
 
     gts: list[GTObject] = []
     order = ([o for o in objs if o.change == "moved"] + [o for o in objs if o.change == "removed"]
-             + [o for o in objs if o.change == "added"])
+             + [o for o in objs if o.change == "added"] + [o for o in objs if o.change == "changed"])
     for gid, o in enumerate(order):
-        V, F = o.local_mesh()
         pts = {}
         for side in ("reference", "rescan"):
             P = o.pose(side)
+            V, F = o.side_local_mesh(side)
             pts[side] = None if P is None else _apply(P, _sample_surface(V, F, GT_SPACING, r_gt)[0])
         T = None
         if o.change == "moved":

@@ -352,3 +352,83 @@ def test_config_validation():
         SynthConfig(bogus=1)
     with pytest.raises(ValueError):
         SynthConfig(num_objects=2, num_moved=2, num_removed=1)
+
+
+# --------------------------------------------------------------------------- benchmark scenarios
+
+
+def _moved_centre_shift(o):
+    """Footprint-centre displacement (m) and yaw (deg) of a moved scene object."""
+    from pipeline.synth import _rect
+    c0 = _rect(o.reference_pose, *o.footprint_local())[0]
+    c1 = _rect(o.rescan_pose, *o.footprint_local())[0]
+    m = o.rescan_pose @ np.linalg.inv(o.reference_pose)
+    return float(np.linalg.norm(c1 - c0)), float(np.degrees(abs(np.arctan2(m[1, 0], m[0, 0]))))
+
+
+def test_rotation_in_place_and_slide():
+    p = make_pair(3, SynthConfig(motion="in_place", yaw_range_deg=(30, 90)))
+    for o in p.scene_objects:
+        if o.change == "moved":
+            shift, yaw = _moved_centre_shift(o)
+            assert shift < 1e-9 and 30 - 1e-6 <= yaw <= 90 + 1e-6
+    p = make_pair(3, SynthConfig(motion="slide", move_range=(0.2, 0.4)))
+    for o in p.scene_objects:
+        if o.change == "moved":
+            shift, yaw = _moved_centre_shift(o)
+            assert 0.2 - 1e-9 <= shift <= 0.4 + 1e-9 and yaw < 1e-6
+            lo, hi = o.footprint_local()
+            axis = o.reference_pose[:2, int(np.argmax(np.asarray(hi) - np.asarray(lo)))]
+            d = o.rescan_pose[:2, 3] - o.reference_pose[:2, 3]
+            assert abs(abs(d @ axis) - np.linalg.norm(d)) < 1e-9     # along its own longer axis
+    with pytest.raises(ValueError):
+        SynthConfig(motion="in_place", yaw_range_deg=(0, 0))
+
+
+def test_small_moves():
+    p = make_pair(4, SynthConfig(move_range=(0.05, 0.10), yaw_range_deg=(-5, 5)))
+    for o in p.scene_objects:
+        if o.change == "moved":
+            m = o.rescan_pose @ np.linalg.inv(o.reference_pose)
+            shift = np.linalg.norm(o.rescan_pose[:2, 3] - m[:2, :2] @ o.reference_pose[:2, 3] - m[:2, 3])
+            assert shift < 1e-9
+
+
+def test_touching_moved_objects():
+    from pipeline.synth import _rect, _separated
+    p = make_pair(2, SynthConfig(num_moved=3, touching=True))
+    moved = [o for o in p.scene_objects if o.change == "moved"]
+    assert len(moved) == 3
+    rects = [_rect(o.rescan_pose, *o.footprint_local()) for o in moved]
+    for i, r in enumerate(rects):   # every moved object touches another (within 1 cm), none overlaps
+        others = [q for j, q in enumerate(rects) if j != i]
+        assert any(not _separated(r, q, 0.01) for q in others)
+        assert all(_separated(r, q, 0.0) for q in others)
+
+
+def test_deformed_curtain_is_a_changed_object():
+    p = make_pair(0, SynthConfig(num_deformed=1))
+    ch = [o for o in p.objects if o.change == "changed"]
+    assert len(ch) == 1 and ch[0].category == "curtain" and ch[0].transform is None
+    a, b = ch[0].reference_points, ch[0].rescan_points
+    assert np.ptp(b[:, 0]) < 0.5 * np.ptp(a[:, 0])    # drawn aside: narrower
+    assert np.ptp(b[:, 1]) > np.ptp(a[:, 1]) + 0.1    # deeper folds
+    gt = p.ground_truth_dict()
+    assert [o["change"] for o in gt["objects"]].count("changed") == 1
+
+
+def test_partial_rescan_covers_part_of_the_room_and_changes_lie_inside():
+    cfg = SynthConfig(rescan_coverage=0.6)
+    p = make_pair(0, cfg)
+    x_max = 0.6 * cfg.room_size[0]
+    assert p.rescan.points[:, 0].max() <= x_max + 0.05
+    assert p.reference.points[:, 0].max() > cfg.room_size[0] - 0.05
+    for o in p.objects:
+        for pts in (o.reference_points, o.rescan_points):
+            if pts is not None:
+                assert pts[:, 0].max() <= x_max
+
+
+def test_no_change_pair():
+    p = make_pair(0, SynthConfig(num_moved=0, num_added=0, num_removed=0))
+    assert p.objects == [] and p.ground_truth_dict()["objects"] == []
