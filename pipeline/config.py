@@ -109,8 +109,9 @@ class RegistrationConfig(_Strict):
     """Step 2: matching, static filter, iterative RANSAC (``pipeline/registration.py``)."""
 
     match_region: Literal["scene", "detections"] = Field(
-        "detections", description="Match over the whole scene (paper) or only near initial detections (ours).")
-    region_radius: float = Field(0.5, gt=0, description="With match_region='detections': radius (m) around them.")
+        "detections", description="Match over the whole scene (paper) or, on each side, only near that "
+        "side's initial detections (ours).")
+    region_radius: float = Field(0.3, gt=0, description="With match_region='detections': radius (m) around them.")
     mutual: bool = Field(True, description="Keep only mutual nearest neighbours in descriptor space.")
     static_distance: float = Field(
         0.2, ge=0, description="Matches shorter than this (m) are static background (released code: 0.2).")

@@ -113,6 +113,9 @@ def _share_within(src: np.ndarray, tree: cKDTree, d: float) -> float:
     return float(np.isfinite(dist).mean())
 
 
+ICP_POINTS = 3000
+
+
 def _icp(src: np.ndarray, dst: np.ndarray, init: np.ndarray, dist: float, iters: int) -> np.ndarray:
     a = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src))
     b = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(dst))
@@ -120,7 +123,7 @@ def _icp(src: np.ndarray, dst: np.ndarray, init: np.ndarray, dist: float, iters:
     crit = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iters)
     # coarse-to-fine: a wide first pass pulls a rough candidate in, the tight one refines
     t = init
-    for d in (4 * dist, 2 * dist, dist):
+    for d in (3 * dist, dist):
         t = o3d.pipelines.registration.registration_icp(a, b, d, t, est, crit).transformation
     return np.asarray(t)
 
@@ -146,11 +149,15 @@ def fit_rigid(src: np.ndarray, dst: np.ndarray, candidates: list[np.ndarray],
     fitness = mean of the shares of src carried within icp_distance of dst and vice versa."""
     if len(src) < 3 or len(dst) < 3 or not candidates:
         return None, 0.0
+    # fits on at most ICP_POINTS points per side (seeded subsample): the object's shape, faster
+    rng = np.random.default_rng(0)
+    src = src[rng.permutation(len(src))[:ICP_POINTS]]
+    dst = dst[rng.permutation(len(dst))[:ICP_POINTS]]
     tree_d, d = cKDTree(dst), config.icp_distance
     # rank the candidates cheaply, refine the best few
     shares = [_share_within(transform_points(m, src), tree_d, 3 * d) for m in candidates]
     order = np.argsort(shares)[::-1]
-    rough = [candidates[i] for i in order[:8] if shares[i] >= 0.7 * shares[order[0]]]
+    rough = [candidates[i] for i in order[:4] if shares[i] >= 0.7 * shares[order[0]]]
     fits = []
 
     def refine(init):

@@ -212,18 +212,23 @@ class _Run:
             thinned = [thin_points(scan.points, scan.colors, cfg.descriptor.voxel_size) for scan in (self.ref, self.res)]
             if hasattr(descriptor, "with_frame"):  # descriptors with room-normalised inputs share one frame
                 descriptor = descriptor.with_frame(thinned[0][0], thinned[1][0])
-            all_det = np.concatenate([initial.reference_points, initial.rescan_points])
             sides = []
-            for k, (pts, cols) in enumerate(thinned):
+            dets = (initial.reference_points, initial.rescan_points)
+            context = getattr(descriptor, "context_radius", None)  # None: needs the whole scan
+            for k, ((pts, cols), det_pts) in enumerate(zip(thinned, dets)):
+                keep = np.ones(len(pts), dtype=bool)
+                if cfg.registration.match_region == "detections":   # each side near its own detections
+                    dist = np.full(len(pts), np.inf)
+                    if len(det_pts):
+                        dist, _ = cKDTree(det_pts).query(pts)
+                    keep = dist <= cfg.registration.region_radius
+                    if context is not None:   # a local descriptor needs only the region and a margin
+                        crop = dist <= cfg.registration.region_radius + context
+                        pts, keep = pts[crop], keep[crop]
+                        cols = cols[crop] if cols is not None else None
                 normals = oriented_normals(pts, cfg.descriptor.normal_radius, eyes)
                 desc = descriptor.describe(pts, cols, normals)
-                if cfg.registration.match_region == "detections":
-                    keep = np.zeros(len(pts), dtype=bool)
-                    if len(all_det):
-                        d, _ = cKDTree(all_det).query(pts, distance_upper_bound=cfg.registration.region_radius)
-                        keep = np.isfinite(d)
-                    pts, desc = pts[keep], desc[keep]
-                sides.append((pts, desc))
+                sides.append((pts[keep], desc[keep]))
                 self.prog.report(0.5 * (k + 1))
             return sides
         return self._once("descriptors", run)

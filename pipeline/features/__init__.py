@@ -6,7 +6,9 @@ A descriptor is any object with a ``name`` and a ``describe`` method::
              normals (N, 3) or None) -> (N, D) float32
 
 It is called once per scan, on the whole (thinned) scan, so that descriptors that need
-scene-level context (the DGCNN's room-normalised coordinates) have it. Rows must be
+scene-level context (the DGCNN's room-normalised coordinates) have it. A descriptor with a
+``context_radius`` (m) attribute is local: the pipeline may call it on a crop that holds
+every point within that radius of the points it needs. Rows must be
 comparable across the two scans with the L2 distance. :func:`get_descriptor` builds
 the one a :class:`~pipeline.config.DescriptorConfig` names.
 """

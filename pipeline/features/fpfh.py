@@ -24,6 +24,11 @@ class FPFHDescriptor:
     normal_radius: float = 0.08
     name: str = "fpfh"
 
+    @property
+    def context_radius(self) -> float:
+        """Points farther than this (m) from a point do not change its descriptor."""
+        return self.radius + self.normal_radius
+
     def describe(self, points: np.ndarray, colors: np.ndarray | None = None,
                  normals: np.ndarray | None = None) -> np.ndarray:
         """(N, 3) points -> (N, 33) float32 histograms, L2-normalised (zero rows stay zero)."""
