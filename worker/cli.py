@@ -19,8 +19,6 @@ def main(argv: list[str]) -> int:
     from worker.app import app
 
     s = get_settings()
-    import os
-
     name = args.hostname or f"ocm@{socket.gethostname()}"
     wargs = ["worker", f"--concurrency={args.concurrency}", f"--loglevel={args.loglevel}", f"--pool={args.pool}",
              "-Q", f"{s.queue},{s.queue}.webhooks", "-n", name, "--without-gossip", "--without-mingle"]

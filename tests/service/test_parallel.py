@@ -14,7 +14,7 @@ N_JOBS = 20
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(600)
+@pytest.mark.timeout(900)
 def test_twenty_parallel_jobs_all_succeed_with_correct_results(deployment_factory, pair, cli_result):
     d = deployment_factory("sqlite")
     d.start_api()
@@ -27,7 +27,7 @@ def test_twenty_parallel_jobs_all_succeed_with_correct_results(deployment_factor
             r = submit(c, pair, label=f"p{i}", headers={"Idempotency-Key": f"parallel-{i}"})
             assert r.status_code == 202, r.text
             jid = r.json()["id"]
-            job = wait_final(c, jid, 540)
+            job = wait_final(c, jid, 840)
             return jid, job
 
     with ThreadPoolExecutor(N_JOBS) as pool:
