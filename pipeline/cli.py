@@ -4,6 +4,8 @@
     ocm config                      print the default configuration as JSON
     ocm synth --out DIR --seed N    write a synthetic scan pair with ground truth
     ocm eval RESULT_DIR TRUTH_DIR   score a result against ground truth
+    ocm bench --suite quick|full    every method on the benchmark suite
+    ocm eval-3rscan ROOT --split validation [--rescans LIST]   the methods on 3RScan
     ocm serve | worker | keys ...   the service (see docs/SERVICE.md)
 
 Exit codes: 0 done, 2 bad input (one line naming the problem), 1 internal error.
@@ -164,6 +166,60 @@ def _cmd_eval(args) -> int:
     return 0
 
 
+def _cmd_bench(args) -> int:
+    from .bench import format_rows, results_markdown, run_suite
+    from .pipeline import METHODS
+    for m in args.methods or []:
+        if m not in METHODS:
+            raise InputError(f"bench: unknown method {m!r} (one of {', '.join(METHODS)})", "bad_config")
+    log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
+    report = run_suite(args.suite, args.methods, cache=args.cache, out_root=args.out, log=log,
+                       semi_real=not args.no_semi_real)
+    rows = list(report["rows"])
+    semi = report.get("semi_real") or {}
+    from .bench import summary_rows
+    for c in semi.get("cases", []):
+        rows += summary_rows([c], report["methods"], c["case"])
+    if args.format == "markdown":
+        text = results_markdown(report)
+    else:
+        text = format_rows(rows, args.format)
+        if args.format == "table" and semi.get("note"):
+            text += "\n" + semi["note"]
+    print(text)
+    if args.write:
+        Path(args.write).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.write).write_text(results_markdown(report))
+    if args.save_json:
+        Path(args.save_json).write_text(json.dumps(report, indent=1, default=float))
+    return 0
+
+
+def _cmd_eval_3rscan(args) -> int:
+    from .bench import format_rows
+    from .threerscan import eval_3rscan
+    rescans = None
+    if args.rescans:
+        p = Path(args.rescans)
+        if p.is_file():
+            rescans = [line.strip() for line in p.read_text().splitlines() if line.strip()]
+        else:
+            rescans = [r for r in args.rescans.split(",") if r]
+    log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
+    cfg = _load_config(args.config, {}) if args.config else None
+    report = eval_3rscan(args.root, args.split, rescans, args.methods, args.out, cfg, log)
+    text = format_rows(report["rows"], args.format, "" if args.format == "json" else report["suite"])
+    print(text)
+    for s in report["skipped"]:
+        print(f"skipped {s}", file=sys.stderr)
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "table.md").write_text(format_rows(report["rows"], "markdown", report["suite"]) + "\n")
+        (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ocm", description="3D change detection: which objects moved, "
                                 "were added or removed between two scans (Objects Can Move, ECCV 2022).")
@@ -199,6 +255,27 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--point-tolerance", type=float, default=0.01, help="accuracy / completeness distance (m)")
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=_cmd_eval)
+    b = sub.add_parser("bench", help="run a benchmark suite: every method on seeded synthetic pairs")
+    b.add_argument("--suite", choices=["quick", "full"], default="quick")
+    b.add_argument("--methods", nargs="+", help="methods to run (default: all)")
+    b.add_argument("--format", choices=["table", "json", "markdown"], default="table")
+    b.add_argument("--cache", help="folder for the generated pairs (default var/bench-cache)")
+    b.add_argument("--out", help="keep every result folder under this folder")
+    b.add_argument("--write", help="also write the markdown report (e.g. bench/RESULTS.md)")
+    b.add_argument("--save-json", help="also write the full report (every pair) as JSON")
+    b.add_argument("--no-semi-real", action="store_true", help="skip the cases from ../shared/data")
+    b.add_argument("--quiet", action="store_true", help="no per-pair progress on stderr")
+    b.set_defaults(func=_cmd_bench)
+    r = sub.add_parser("eval-3rscan", help="run and score the methods on 3RScan rescans")
+    r.add_argument("root", help="folder with 3RScan.json and the scan folders")
+    r.add_argument("--split", default="validation", help="train | validation | test | all")
+    r.add_argument("--rescans", help="file with one rescan id a line (or ids separated by commas)")
+    r.add_argument("--methods", nargs="+", help="methods to run (default: all)")
+    r.add_argument("--config", help="JSON configuration (see `ocm config`)")
+    r.add_argument("--out", help="write the ground truth, every result, table.md and report.json here")
+    r.add_argument("--format", choices=["table", "json", "markdown"], default="table")
+    r.add_argument("--quiet", action="store_true")
+    r.set_defaults(func=_cmd_eval_3rscan)
     for name in SERVICE_COMMANDS:
         sub.add_parser(name, help=f"service: `ocm {name} --help`", add_help=False)
     return p

@@ -1,0 +1,280 @@
+"""The benchmark: suites of seeded synthetic pairs (and semi-real cases when
+``../shared/data`` is present), every method on every pair, one method x metric table.
+
+    ocm bench --suite quick|full [--methods ours palazzolo ...] [--format table|json|markdown]
+
+A *case* is a named scenario with its :class:`~pipeline.synth.SynthConfig` and a seed.
+``quick`` has 6 pairs, ``full`` 34 (every scenario of issue 3). Each pair is generated
+into a cache folder once, all methods run on it through
+:func:`pipeline.pipeline.run_methods` (shared stages computed once; each method's
+``seconds`` are the stages it needs, as if run alone), and each result is scored with
+:func:`pipeline.metrics.evaluate_pair`. Suite figures are :func:`pipeline.metrics.aggregate`
+over the pairs (object sides pooled; discovery_cc, recall, precision averaged per pair).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from .metrics import aggregate, evaluate_pair, load_objects
+from .pipeline import METHODS
+
+BENCH_VIEWS = 48       # poses per synthetic pair (the synth default is 80): a bench pair in about a minute
+
+
+@dataclass(frozen=True)
+class Case:
+    """One benchmark pair: ``scenario`` name, synthetic config overrides and seed."""
+
+    scenario: str
+    seed: int
+    synth: dict = field(default_factory=dict)
+    kind: str = "synthetic"          # "synthetic" or "semi-real"
+
+    @property
+    def name(self) -> str:
+        return f"{self.scenario}-{self.seed}"
+
+
+NO_CHANGE = {"num_moved": 0, "num_added": 0, "num_removed": 0}
+
+# scenario -> (synth overrides per case, seeds)
+SCENARIOS: dict[str, list[dict]] = {
+    "large-moves": [{}, {}, {}, {}],
+    "small-moves": [{"move_range": (0.05, 0.10), "yaw_range_deg": (-5.0, 5.0)}] * 3,
+    "rotation-in-place": [{"motion": "in_place", "yaw_range_deg": (30.0, 120.0)}] * 3,
+    "slide-along-itself": [{"motion": "slide", "move_range": (0.15, 0.4)}] * 3,
+    "touching": [{"num_moved": 3, "touching": True}] * 3,
+    "non-rigid": [{"num_deformed": 1}] * 3,
+    "partial-rescan": [{"rescan_coverage": 0.6}] * 3,
+    "misalignment": [{"misalignment_m": 0.005, "misalignment_deg": 0.25},
+                     {"misalignment_m": 0.01, "misalignment_deg": 0.5},
+                     {"misalignment_m": 0.02, "misalignment_deg": 1.0}],
+    "noise-holes": [{"noise_std": 0.006, "holes": 8}, {"noise_std": 0.01, "holes": 12}],
+    "point-cloud": [{"point_cloud": True}] * 3,
+    "no-change": [dict(NO_CHANGE), dict(NO_CHANGE), {**NO_CHANGE, "point_cloud": True},
+                  {**NO_CHANGE, "misalignment_m": 0.01, "misalignment_deg": 0.5}],
+}
+
+
+def full_suite() -> list[Case]:
+    out = []
+    for k, (scenario, variants) in enumerate(SCENARIOS.items()):
+        for j, synth in enumerate(variants):
+            out.append(Case(scenario, 100 * (k + 1) + j, dict(synth)))
+    return out
+
+
+def quick_suite() -> list[Case]:
+    keep = {"large-moves": 1, "small-moves": 1, "touching": 1, "non-rigid": 1, "partial-rescan": 1, "no-change": 1}
+    out, seen = [], {}
+    for c in full_suite():
+        if seen.get(c.scenario, 0) < keep.get(c.scenario, 0):
+            seen[c.scenario] = seen.get(c.scenario, 0) + 1
+            out.append(c)
+    return out
+
+
+SUITES: dict[str, Callable[[], list[Case]]] = {"quick": quick_suite, "full": full_suite}
+
+
+def prepare_case(case: Case, cache: Path) -> Path:
+    """The pair's folder (reference.ply, rescan.ply, poses.json, ground_truth/), made once."""
+    from .synth import SynthConfig, make_pair, write_pair
+    folder = cache / case.name
+    stamp = folder / "case.json"
+    want = json.dumps({"seed": case.seed, "synth": case.synth, "views": BENCH_VIEWS}, sort_keys=True)
+    if stamp.is_file() and stamp.read_text() == want:
+        return folder
+    cfg = SynthConfig(**{"num_views": BENCH_VIEWS, **case.synth})
+    write_pair(make_pair(case.seed, cfg), folder)
+    stamp.write_text(want)
+    return folder
+
+
+def run_case(folder: Path, methods: list[str], out_root: Path | None = None, config=None) -> dict[str, dict]:
+    """All methods on one prepared pair folder: method -> {"eval": evaluate_pair result, "seconds"}."""
+    from .pipeline import run_methods
+    poses = folder / "poses.json"
+    gt = folder / "ground_truth"
+    results = run_methods(folder / "reference.ply", folder / "rescan.ply", methods,
+                          poses=poses if poses.is_file() else None, config=config,
+                          gt_transforms=gt / "result.json")
+    truth = load_objects(gt)
+    out = {}
+    for m, r in results.items():
+        if out_root is not None:
+            r.write(out_root / folder.name / m)
+            pred = load_objects(out_root / folder.name / m)
+        else:
+            import tempfile
+            with tempfile.TemporaryDirectory() as tmp:
+                r.write(tmp)
+                pred = load_objects(tmp)
+        out[m] = {"eval": evaluate_pair(pred, truth), "seconds": float(r.timings_s["total"])}
+    return out
+
+
+def run_suite(suite: str, methods: list[str] | None = None, cache: str | Path | None = None,
+              out_root: str | Path | None = None, log: Callable[[str], None] | None = None,
+              semi_real: bool = True, data_root: str | Path | None = None) -> dict:
+    """Run a suite; returns {"suite", "methods", "cases": [...], "rows": [...], "semi_real": ...}."""
+    methods = list(methods or METHODS)
+    cache = Path(cache or os.environ.get("OCM_BENCH_CACHE", "var/bench-cache"))
+    cache.mkdir(parents=True, exist_ok=True)
+    out_root = Path(out_root) if out_root else None
+    cases = SUITES[suite]()
+    per_case = []
+    for i, case in enumerate(cases):
+        t0 = time.perf_counter()
+        folder = prepare_case(case, cache)
+        res = run_case(folder, methods, out_root)
+        per_case.append({"case": case.name, "scenario": case.scenario, "kind": case.kind, "results": res})
+        if log:
+            o = res.get("ours") or next(iter(res.values()))
+            log(f"[{i + 1}/{len(cases)}] {case.name}: {time.perf_counter() - t0:.0f} s; "
+                + ", ".join(f"{m} disc {_f(r['eval']['discovery'])} iou {_f(r['eval']['mean_iou'])} "
+                            f"fp {r['eval']['fp_objects']}" for m, r in res.items()))
+    semi = None
+    if semi_real:
+        from .semireal import semi_real_cases
+        semi = semi_real_cases(methods, data_root, cache, out_root, log)
+    return {"suite": suite, "methods": methods, "cases": per_case,
+            "rows": summary_rows(per_case, methods, suite), "semi_real": semi}
+
+
+def _f(v) -> str:
+    return "-" if v is None else f"{v:.2f}"
+
+
+def summary_rows(per_case: list[dict], methods: list[str], suite: str, label: str | None = None) -> list[dict]:
+    """One row per method: the suite metrics and mean seconds per pair."""
+    rows = []
+    for m in methods:
+        evals = [c["results"][m]["eval"] for c in per_case if m in c["results"]]
+        if not evals:
+            continue
+        agg = aggregate(evals)
+        secs = [c["results"][m]["seconds"] for c in per_case if m in c["results"]]
+        row = {"method": m, "suite": label or suite, **{k: v for k, v in agg.items()}}
+        row["seconds"] = sum(secs) / len(secs)
+        rows.append(row)
+    return rows
+
+
+def scenario_rows(per_case: list[dict], methods: list[str]) -> list[dict]:
+    out = []
+    for scen in dict.fromkeys(c["scenario"] for c in per_case):
+        out += summary_rows([c for c in per_case if c["scenario"] == scen], methods, scen)
+    return out
+
+
+JSON_KEYS = ("method", "suite", "mean_iou", "discovery", "discovery_cc", "recall", "precision", "fp_objects",
+             "seconds")
+TABLE_COLUMNS = [("method", "method"), ("mean_iou", "mIoU"), ("discovery", "disc"), ("discovery_cc", "disc_cc"),
+                 ("recall", "recall"), ("precision", "prec"), ("accuracy", "acc@1cm"), ("completeness", "comp@1cm"),
+                 ("transform_recall_10cm_10deg", "T@10"), ("transform_recall_20cm_20deg", "T@20"),
+                 ("median_translation_error_m", "t_err m"), ("median_rotation_error_deg", "r_err deg"),
+                 ("type_accuracy", "type"), ("fp_objects", "fp/pair"), ("nochange_false_volume_m3", "nc fp m3"),
+                 ("nochange_clean_share", "nc clean"), ("seconds", "s/pair")]
+
+
+def _cell(v, key) -> str:
+    if v is None:
+        return "-"
+    if key == "method":
+        return str(v)
+    if key == "seconds":
+        return f"{v:.1f}"
+    if key in ("median_translation_error_m", "nochange_false_volume_m3"):
+        return f"{v:.3f}"
+    return f"{v:.2f}" if isinstance(v, float) else str(v)
+
+
+def format_rows(rows: list[dict], fmt: str, title: str = "") -> str:
+    if fmt == "json":
+        return json.dumps([{k: r.get(k) for k in JSON_KEYS} for r in rows], indent=2)
+    heads = [h for _, h in TABLE_COLUMNS]
+    cells = [[_cell(r.get(k), k) for k, _ in TABLE_COLUMNS] for r in rows]
+    if fmt == "markdown":
+        lines = ["| " + " | ".join(heads) + " |", "|" + "|".join("---" for _ in heads) + "|"]
+        lines += ["| " + " | ".join(c) + " |" for c in cells]
+        return ((f"**{title}**\n\n" if title else "") + "\n".join(lines))
+    widths = [max(len(h), *(len(c[i]) for c in cells)) if cells else len(h) for i, h in enumerate(heads)]
+    lines = ["  ".join(h.ljust(w) for h, w in zip(heads, widths))]
+    lines += ["  ".join(c.ljust(w) for c, w in zip(row, widths)) for row in cells]
+    return ((title + "\n") if title else "") + "\n".join(lines)
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{platform.node()}, {cpu}, {os.cpu_count()} CPUs, Python {platform.python_version()}"
+
+
+def commit() -> str:
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                               text=True, timeout=10)
+        return rev.stdout.strip() + (" (with uncommitted changes)" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def results_markdown(report: dict) -> str:
+    """bench/RESULTS.md: date, machine, commit, the suite table, per-scenario tables, semi-real rows."""
+    from datetime import datetime, timezone
+    lines = [f"# Benchmark results: suite `{report['suite']}`", "",
+             f"- date: {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
+             f"- machine: {machine()}", f"- commit: {commit()}",
+             f"- pairs: {len(report['cases'])} synthetic ({BENCH_VIEWS} poses each); methods: "
+             f"{', '.join(report['methods'])}",
+             "- command: `ocm bench --suite " + report["suite"] + " --format markdown`", "",
+             "Metric names (docs in `pipeline/metrics.py`): mIoU = mean best IoU per ground-truth object side "
+             "(0.1 m voxels); disc = share of sides with IoU > 0.2; disc_cc = the paper's protocol (components "
+             "of all ground-truth voxels vs components of all predicted voxels; what the authors' code prints "
+             "as \"Mean IoU\"); recall / prec = voxel recall / precision per pair, averaged; acc/comp = point "
+             "accuracy / completeness at 1 cm; T@10, T@20 = transform recall at (10 cm, 10 deg), (20 cm, 20 deg); "
+             "type = change-type accuracy; fp/pair = predicted objects sharing no voxel with the truth; nc = "
+             "no-change pairs (false volume m^3 per pair, share of pairs without a false object > 0.02 m^3); "
+             "s/pair = seconds per pair for that method alone (shared stages counted for each method).", "",
+             "## All synthetic pairs", "", format_rows(report["rows"], "markdown"), "",
+             "## Per scenario", ""]
+    for row_group in _group(scenario_rows(report["cases"], report["methods"])):
+        lines += [format_rows(row_group, "markdown", row_group[0]["suite"]), ""]
+    lines += ["## Semi-real cases (../shared/data)", ""]
+    semi = report.get("semi_real")
+    if not semi or not semi.get("cases"):
+        lines.append((semi or {}).get("note", "not run"))
+    else:
+        if semi.get("note"):
+            lines += [semi["note"], ""]
+        for c in semi["cases"]:
+            lines += [format_rows(summary_rows([c], report["methods"], c["case"]), "markdown", c["case"]), ""]
+    return "\n".join(lines) + "\n"
+
+
+def _group(rows):
+    out, cur = [], []
+    for r in rows:
+        if cur and r["suite"] != cur[0]["suite"]:
+            out.append(cur)
+            cur = []
+        cur.append(r)
+    if cur:
+        out.append(cur)
+    return out
