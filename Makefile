@@ -6,7 +6,7 @@ OCM   := $(VENV)/bin/ocm
 SAMPLE ?= sample
 OUT   ?= out/demo
 
-.PHONY: install install-cutpursuit demo demo-cli test test-fast bench bench-speed serve clean
+.PHONY: install install-cutpursuit demo demo-cli test test-fast bench bench-speed bench-quick bench-full serve clean
 
 install: $(VENV)/.installed
 
@@ -50,7 +50,17 @@ test-fast: install
 bench-speed: install
 	$(PY) bench/speed.py
 
-bench: bench-speed
+# the quality benchmark (issue 3): every method on the seeded synthetic suite (+ semi-real cases
+# when ../shared/data is present); full = 34 pairs, about a minute per pair and method set on 8 cores
+bench-quick: install
+	nice $(OCM) bench --suite quick --format markdown
+
+bench-full: install
+	@mkdir -p var/bench
+	nice $(OCM) bench --suite full --format table --write bench/RESULTS.md --save-json var/bench/full.json \
+	  --out var/bench/results
+
+bench: bench-speed bench-full
 	$(PY) bench/dgcnn_speed.py
 
 serve: install
