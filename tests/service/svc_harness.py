@@ -181,7 +181,18 @@ class Deployment:
         import redis
 
         r = redis.Redis.from_url(REDIS_URL)
-        r.delete(self.queue, self.queue + ".webhooks")
+        # unacknowledged messages of this deployment's queues (a killed worker's job) would be
+        # restored by any other worker on this Redis after the visibility timeout: drop them first
+        mine = {self.queue, self.queue + ".webhooks"}
+        for tag, raw in r.hscan_iter("unacked"):
+            try:
+                routing_key = json.loads(raw)[2]
+            except (ValueError, IndexError, TypeError):
+                continue
+            if routing_key in mine:
+                r.hdel("unacked", tag)
+                r.zrem("unacked_index", tag)
+        r.delete(*mine)
         for k in r.scan_iter(f"*{self.queue}*"):
             r.delete(k)
 
