@@ -324,3 +324,50 @@ def test_auth_off_only_when_the_operator_says_so(tmp_path, svc, pair):
         d.stop()
     with svc.client(None) as c:  # the default deployment (no OCM_AUTH) refuses
         assert_problem(c.get("/v1/jobs"), 401)
+
+
+def _rss_kb(pid: int) -> int:
+    with open(f"/proc/{pid}/status") as fh:
+        return next(int(line.split()[1]) for line in fh if line.startswith("VmRSS:"))
+
+
+def test_uploads_stream_to_disk_not_memory(tmp_path, svc, pair):
+    """A 96 MB upload leaves the API's resident memory about where it was."""
+    import threading
+
+    size = 96 << 20
+    d = Deployment(tmp_path, svc.db_url, OCM_MAX_UPLOAD_BYTES=size * 2)
+    big = tmp_path / "big.ply"
+    with open(big, "wb") as fh:
+        fh.write(b"ply\nformat binary_little_endian 1.0\nelement vertex 8388608\nproperty float x\n"
+                 b"property float y\nproperty float z\nend_header\n")
+        chunk = os.urandom(1 << 20)
+        for _ in range(size >> 20):
+            fh.write(chunk)
+    try:
+        d.start_api()
+        pid = d.api.p.pid
+        with d.client(svc.keys["alice"]) as c:
+            submit(c, pair).raise_for_status()  # warm up: imports, first-request allocations
+            before = _rss_kb(pid)
+            peak = [before]
+            stop = threading.Event()
+
+            def watch():
+                while not stop.is_set():
+                    peak[0] = max(peak[0], _rss_kb(pid))
+                    time.sleep(0.05)
+
+            t = threading.Thread(target=watch)
+            t.start()
+            try:
+                r = submit(c, {**pair, "reference": big})
+            finally:
+                stop.set()
+                t.join()
+            assert r.status_code == 202, r.text
+            assert r.json()["inputs"]["reference"]["size"] == big.stat().st_size
+            assert (peak[0] - before) < 24 * 1024, f"RSS grew {peak[0] - before} kB during a {size >> 20} MB upload"
+            c.post(f"/v1/jobs/{r.json()['id']}/cancel")
+    finally:
+        d.stop()
