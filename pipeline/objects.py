@@ -3,8 +3,9 @@
 1. **Fuse.** The changed points of each side (points of changed supervoxels) are put on a
    ``voxel_size`` grid (10 cm, as the paper) and split into 26-connected components.
 2. **Link.** A reference and a rescan component are one object when a dominant transform
-   T carries at least half of one onto the other's changed points, or when they share at
-   least ``overlap_link`` of the smaller one's voxels (a small motion, a change in place). Components left with a
+   T carries at least half of each onto the other (each component takes its best partner
+   only, and their colours must agree), or when they share at least ``overlap_link`` of the
+   smaller one's voxels (a small motion, a change in place). Components left with a
    single side are paired by shape too: a "removed" and an "added" component of similar
    size are one moved object when a rigid fit (ICP from a yaw sweep about the vertical
    axis through their centroids) carries one onto the other, and their mean colours
@@ -114,6 +115,7 @@ def _share_within(src: np.ndarray, tree: cKDTree, d: float) -> float:
 
 
 ICP_POINTS = 3000
+MAX_COLOR_DIFFERENCE = 0.12   # largest difference of mean colour (per channel, [0, 1]) of one object's sides
 
 
 def _icp(src: np.ndarray, dst: np.ndarray, init: np.ndarray, dist: float, iters: int) -> np.ndarray:
@@ -218,7 +220,10 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
     d = config.icp_distance
     tree_b = cKDTree(b_all) if len(b_all) else None
     tree_a = cKDTree(a_all) if len(a_all) else None
-    # link (a) by a dominant transform carrying half a component onto the other side's changes
+    # link (a) by a dominant transform: T carries at least half of reference component i onto
+    # rescan component j and T^-1 half of j back onto i; one partner per component (the best),
+    # colours alike when both scans have colour (two similar chairs must not be chained)
+    share = {}
     for t in transforms:
         inv = np.linalg.inv(t)
         for c in range(n_comp):
@@ -228,8 +233,22 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
                 continue
             dist, j = tree.query(transform_points(m, pts), distance_upper_bound=d)
             ok = np.isfinite(dist)
-            if ok.mean() >= 0.5:
-                uf.union(c, int(np.bincount(target[j[ok]]).argmax()))
+            hits = np.bincount(target[j[ok]], minlength=n_comp) / len(pts)
+            for other in np.flatnonzero(hits >= 0.5):
+                key = (c, int(other)) if c < na else (int(other), c)
+                share.setdefault((key, id(t)), [0.0, 0.0])[0 if c < na else 1] = float(hits[other])
+    scored = sorted(((min(v), key) for (key, _), v in share.items() if min(v) >= 0.5), reverse=True)
+    partnered: set[int] = set()
+    for _, (ca, cb) in scored:
+        if ca in partnered or cb in partnered:
+            continue
+        if ref_colors is not None and res_colors is not None:
+            col_a = ref_colors[ri[comp_a == ca]].mean(axis=0)
+            col_b = res_colors[si[comp_b == cb]].mean(axis=0)
+            if np.abs(col_a - col_b).max() > MAX_COLOR_DIFFERENCE:
+                continue
+        partnered.update((ca, cb))
+        uf.union(ca, cb)
     # link (b) by overlap: a reference and a rescan component sharing voxels (small motions,
     # non-rigid changes in place)
     if len(a_all) and len(b_all):
@@ -347,7 +366,7 @@ def _substantial(a: np.ndarray, b: np.ndarray, config: ObjectsConfig) -> bool:
 
 def _pair_one_sided(cands: list, ref_points: np.ndarray, res_points: np.ndarray,
                     ref_colors: np.ndarray | None, res_colors: np.ndarray | None,
-                    config: ObjectsConfig, max_pairs: int = 400, max_color_difference: float = 0.12) -> list:
+                    config: ObjectsConfig, max_pairs: int = 400, max_color_difference: float = MAX_COLOR_DIFFERENCE) -> list:
     """Merge a reference-only and a rescan-only candidate that one rigid motion relates
     (similar size, similar mean colour when both scans have colour, and a rigid fit)."""
     removed = [i for i, (ia, ib) in enumerate(cands) if len(ia) and not len(ib)]
