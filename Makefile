@@ -63,8 +63,21 @@ bench-full: install
 bench: bench-speed bench-full
 	$(PY) bench/dgcnn_speed.py
 
+demo-service: install $(SAMPLE)/poses.json
+	$(PY) scripts/demo_service.py $(SAMPLE)
+
+test-service: install
+	$(PY) -m pytest tests/service -m "not slow"
+
+bench-service: install
+	$(PY) scripts/bench_service.py --jobs 20 --concurrency 2
+
+# Redis if none answers, one worker (+ beat), the API on $(OCM_HOST):$(OCM_PORT) (127.0.0.1:8000)
 serve: install
 	bash scripts/serve.sh
+
+openapi: install
+	$(PY) -m service.openapi > openapi/openapi.json
 
 clean:
 	rm -rf $(SAMPLE) out var .pytest_cache
