@@ -256,7 +256,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=_cmd_eval)
     b = sub.add_parser("bench", help="run a benchmark suite: every method on seeded synthetic pairs")
-    b.add_argument("--suite", choices=["quick", "full"], default="quick")
+    b.add_argument("--suite", choices=["quick", "full", "semi-real"], default="quick",
+                   help="quick: 6 synthetic pairs, full: 34; both add the semi-real cases; semi-real: those alone")
     b.add_argument("--methods", nargs="+", help="methods to run (default: all)")
     b.add_argument("--format", choices=["table", "json", "markdown"], default="table")
     b.add_argument("--cache", help="folder for the generated pairs (default var/bench-cache)")

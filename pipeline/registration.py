@@ -198,3 +198,41 @@ def dominant_transforms(points_a: np.ndarray, desc_a: np.ndarray, points_b: np.n
     transforms = iterative_ransac(points_a[pairs[:, 0]], points_b[pairs[:, 1]], config) if len(pairs) else []
     transforms = [replace(t, inlier_index=pairs[t.inlier_index]) for t in transforms]
     return transforms, {"matches": n_matches, "non_static_matches": int(len(pairs))}
+
+
+def refine_transforms(points_a: np.ndarray, points_b: np.ndarray, transforms: list[RigidTransform],
+                      support_a: np.ndarray, support_b: np.ndarray, radius: float = 0.15,
+                      distance: float = 0.03) -> list[RigidTransform]:
+    """Each transform refined by point-to-point ICP on the scan points around its RANSAC
+    support (``support_a`` / ``support_b``: the matched points; the transform's
+    ``inlier_index`` pairs index them): points_a within ``radius`` of its inliers onto points_b
+    within ``radius`` of theirs, correspondences 2x then 1x ``distance``. A refined transform
+    replaces the RANSAC one only when it carries more of those points within ``distance``."""
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+    out = []
+    tree_a, tree_b = cKDTree(points_a), cKDTree(points_b)
+    est = o3d.pipelines.registration.TransformationEstimationPointToPoint()
+    crit = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=30)
+    for t in transforms:
+        if t.inlier_index is None or len(t.inlier_index) < 3:
+            out.append(t)
+            continue
+        ia = np.unique(np.concatenate(tree_a.query_ball_point(support_a[t.inlier_index[:, 0]], radius)).astype(np.int64))
+        ib = np.unique(np.concatenate(tree_b.query_ball_point(support_b[t.inlier_index[:, 1]], radius)).astype(np.int64))
+        if len(ia) < 10 or len(ib) < 10:
+            out.append(t)
+            continue
+        a, b = points_a[ia], points_b[ib]
+        pa = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(a))
+        pb = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(b))
+        m = t.matrix
+        for d in (2 * distance, distance):
+            m = np.asarray(o3d.pipelines.registration.registration_icp(pa, pb, d, m, est, crit).transformation)
+        tb = cKDTree(b)
+
+        def fit(mat):
+            return float(np.isfinite(tb.query(a @ mat[:3, :3].T + mat[:3, 3], distance_upper_bound=distance)[0]).mean())
+
+        out.append(replace(t, matrix=m) if fit(m) > fit(t.matrix) else t)
+    return out

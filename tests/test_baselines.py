@@ -106,3 +106,30 @@ def test_every_method_end_to_end(tmp_path):
     assert scores["ours"]["discovery"] >= scores["ransac-inliers"]["discovery"]
     assert scores["ours"]["recall"] > scores["palazzolo"]["recall"]
     assert scores["gt-transforms"]["discovery"] >= 0.8
+
+
+def test_refine_transforms_tightens_a_rough_ransac_transform():
+    from pipeline.metrics import transform_error
+    from pipeline.registration import refine_transforms
+    rng = np.random.default_rng(3)
+    # a box-shaped object's surface, moved by T; the scene around it static
+    box = rng.uniform([0, 0, 0], [0.6, 0.4, 0.5], (3000, 3))
+    box[np.arange(3000) % 3 == 0, 0] = 0.0
+    box[np.arange(3000) % 3 == 1, 1] = 0.0
+    box[np.arange(3000) % 3 == 2, 2] = 0.5
+    a = np.radians(25)
+    T = np.eye(4)
+    T[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+    T[:3, 3] = [1.0, 0.3, 0.0]
+    moved = box @ T[:3, :3].T + T[:3, 3]
+    b2 = np.radians(2.5)
+    rough = T.copy()
+    rough[:3, :3] = T[:3, :3] @ np.array([[np.cos(b2), -np.sin(b2), 0], [np.sin(b2), np.cos(b2), 0], [0, 0, 1]])
+    rough[:3, 3] += [0.025, -0.02, 0.0]
+    idx = np.stack([np.arange(0, 3000, 60), np.arange(0, 3000, 60)], 1)
+    t = RigidTransform(rough, len(idx), idx)
+    out = refine_transforms(box, moved, [t, RigidTransform(np.eye(4), 3)], box, moved)
+    te0, re0 = transform_error(rough, T, box)
+    te, re = transform_error(out[0].matrix, T, box)
+    assert te < 0.3 * te0 and re < 0.5 * re0 and out[0].inliers == t.inliers
+    assert out[1].inlier_index is None and np.array_equal(out[1].matrix, np.eye(4))
