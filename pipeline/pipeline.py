@@ -299,6 +299,8 @@ def run_methods(reference: str | Path | Scan, rescan: str | Path | Scan, methods
     for m in methods:
         if m not in METHODS:
             raise InputError(f"method: unknown method {m!r} (one of {', '.join(METHODS)})", "bad_config")
+    if "gt-transforms" in methods:   # bad or missing ground truth fails before any work
+        gt_transforms = load_gt_transforms(gt_transforms)
     cfg = _as_config(config)
     prog = _Progress(progress)
     run = _Run(reference, rescan, poses, cfg, prog, rescan_to_reference)

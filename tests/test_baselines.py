@@ -133,3 +133,11 @@ def test_refine_transforms_tightens_a_rough_ransac_transform():
     te, re = transform_error(out[0].matrix, T, box)
     assert te < 0.3 * te0 and re < 0.5 * re0 and out[0].inliers == t.inliers
     assert out[1].inlier_index is None and np.array_equal(out[1].matrix, np.eye(4))
+
+
+def test_gt_transforms_method_without_ground_truth_fails_first(tmp_path):
+    from pipeline.cli import main
+    assert main(["detect", str(tmp_path / "a.ply"), str(tmp_path / "b.ply"), "--method", "gt-transforms",
+                 "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    assert main(["detect", str(tmp_path / "a.ply"), str(tmp_path / "b.ply"), "--method", "gt-transforms",
+                 "--gt-transforms", str(tmp_path / "none.json"), "--out", str(tmp_path / "o"), "--quiet"]) == 2
