@@ -132,11 +132,17 @@ def run_suite(suite: str, methods: list[str] | None = None, cache: str | Path | 
     cache.mkdir(parents=True, exist_ok=True)
     out_root = Path(out_root) if out_root else None
     cases = SUITES[suite]()
-    per_case = []
+    per_case, failed = [], []
     for i, case in enumerate(cases):
         t0 = time.perf_counter()
         folder = prepare_case(case, cache)
-        res = run_case(folder, methods, out_root)
+        try:
+            res = run_case(folder, methods, out_root)
+        except Exception as exc:  # one broken pair is reported, the suite goes on
+            if log:
+                log(f"[{i + 1}/{len(cases)}] {case.name}: FAILED {type(exc).__name__}: {exc}")
+            failed.append(f"{case.name}: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
+            continue
         per_case.append({"case": case.name, "scenario": case.scenario, "kind": case.kind, "results": res})
         if log:
             o = res.get("ours") or next(iter(res.values()))
@@ -147,7 +153,7 @@ def run_suite(suite: str, methods: list[str] | None = None, cache: str | Path | 
     if semi_real:
         from .semireal import semi_real_cases
         semi = semi_real_cases(methods, data_root, cache, out_root, log)
-    return {"suite": suite, "methods": methods, "cases": per_case,
+    return {"suite": suite, "methods": methods, "cases": per_case, "failed": failed,
             "rows": summary_rows(per_case, methods, suite), "semi_real": semi}
 
 
@@ -254,6 +260,8 @@ def results_markdown(report: dict) -> str:
              "no-change pairs (false volume m^3 per pair, share of pairs without a false object > 0.02 m^3); "
              "s/pair = seconds per pair for that method alone (shared stages counted for each method).", "",
              "## All synthetic pairs", "", format_rows(report["rows"], "markdown"), "",
+             *([f"Failed pairs (left out of the figures): {'; '.join(report['failed'])}", ""]
+               if report.get("failed") else []),
              "## Per scenario", ""]
     for row_group in _group(scenario_rows(report["cases"], report["methods"])):
         lines += [format_rows(row_group, "markdown", row_group[0]["suite"]), ""]

@@ -226,6 +226,10 @@ class _Run:
                         crop = dist <= cfg.registration.region_radius + context
                         pts, keep = pts[crop], keep[crop]
                         cols = cols[crop] if cols is not None else None
+                if not keep.any():   # nothing detected on this side (a pair without change): no matches
+                    sides.append((pts[:0], np.zeros((0, 1), dtype=np.float32)))
+                    self.prog.report(0.5 * (k + 1))
+                    continue
                 normals = oriented_normals(pts, cfg.descriptor.normal_radius, eyes)
                 desc = descriptor.describe(pts, cols, normals)
                 sides.append((pts[keep], desc[keep]))

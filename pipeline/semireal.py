@@ -7,7 +7,8 @@
   stood, the floor is filled (a grid at the scan's spacing on the floor height, in the floor's
   mean colour), so the old place shows floor, as a real rescan would. Suitable: not wall /
   floor / ceiling (NYU40 1, 2, 22), at least 300 points, a bounding-box diagonal of 0.4-1.8 m,
-  its lowest point within 0.35 m of the floor. No poses: views are generated.
+  its lowest point within 0.35 m of the floor. No poses: views are generated. Points more
+  than 10 cm below the floor (reconstruction artefacts) are dropped from both scans.
 - ``7scenes-kitchen-nochange``: the 7-Scenes "redkitchen" RGB-D frames split into two disjoint
   subsets (frames 0, 8, 16, ... and 4, 12, 20, ...), each fused with Open3D's
   ``UniformTSDFVolume`` into a mesh: two real scans of one unchanged kitchen (sensor noise,
@@ -69,6 +70,10 @@ def build_3rscan_case(npy: Path, folder: Path, seed: int = 0) -> Path | None:
     if floor.sum() < 50:
         return None
     floor_z = float(np.median(pts[floor, 2]))
+    # points more than 10 cm below the floor are reconstruction artefacts (scene 1 has some 1.5 m
+    # down); generated views stand 1.5 m above the lowest point, so they go
+    ok = pts[:, 2] >= floor_z - 0.1
+    pts, col, oid, nyu, floor = pts[ok], col[ok], oid[ok], nyu[ok], floor[ok]
     floor_col = col[floor].mean(0)
     spacing = point_spacing(pts)
     cands = []
@@ -201,7 +206,13 @@ def semi_real_cases(methods, data_root=None, cache=None, out_root=None, log=None
             if build(folder) is None:
                 notes.append(f"{name}: skipped, the data did not give a case")
                 continue
-        res = run_case(folder, list(methods), Path(out_root) if out_root else None)
+        try:
+            res = run_case(folder, list(methods), Path(out_root) if out_root else None)
+        except Exception as exc:  # reported, the others go on
+            notes.append(f"{name}: FAILED {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
+            if log:
+                log(f"[semi-real] {name}: FAILED {type(exc).__name__}: {exc}")
+            continue
         out.append({"case": name, "scenario": name, "kind": "semi-real", "results": res})
         if log:
             log(f"[semi-real] {name}: " + ", ".join(
