@@ -125,13 +125,13 @@ def run_case(folder: Path, methods: list[str], out_root: Path | None = None, con
 
 def run_suite(suite: str, methods: list[str] | None = None, cache: str | Path | None = None,
               out_root: str | Path | None = None, log: Callable[[str], None] | None = None,
-              semi_real: bool = True, data_root: str | Path | None = None) -> dict:
+              semi_real: bool = True, data_root: str | Path | None = None, shard: tuple[int, int] = (0, 1)) -> dict:
     """Run a suite; returns {"suite", "methods", "cases": [...], "rows": [...], "semi_real": ...}."""
     methods = list(methods or METHODS)
     cache = Path(cache or os.environ.get("OCM_BENCH_CACHE", "var/bench-cache"))
     cache.mkdir(parents=True, exist_ok=True)
     out_root = Path(out_root) if out_root else None
-    cases = SUITES[suite]()
+    cases = [c for i, c in enumerate(SUITES[suite]()) if i % shard[1] == shard[0]]   # shard k of n
     per_case, failed = [], []
     for i, case in enumerate(cases):
         t0 = time.perf_counter()
@@ -185,7 +185,7 @@ def scenario_rows(per_case: list[dict], methods: list[str]) -> list[dict]:
 
 JSON_KEYS = ("method", "suite", "mean_iou", "discovery", "discovery_cc", "recall", "precision", "fp_objects",
              "seconds")
-TABLE_COLUMNS = [("method", "method"), ("mean_iou", "mIoU"), ("discovery", "disc"), ("discovery_cc", "disc_cc"),
+TABLE_COLUMNS = [("method", "method"), ("suite", "suite"), ("mean_iou", "mIoU"), ("discovery", "disc"), ("discovery_cc", "disc_cc"),
                  ("recall", "recall"), ("precision", "prec"), ("accuracy", "acc@1cm"), ("completeness", "comp@1cm"),
                  ("transform_recall_10cm_10deg", "T@10"), ("transform_recall_20cm_20deg", "T@20"),
                  ("median_translation_error_m", "t_err m"), ("median_rotation_error_deg", "r_err deg"),
@@ -196,7 +196,7 @@ TABLE_COLUMNS = [("method", "method"), ("mean_iou", "mIoU"), ("discovery", "disc
 def _cell(v, key) -> str:
     if v is None:
         return "-"
-    if key == "method":
+    if key in ("method", "suite"):
         return str(v)
     if key == "seconds":
         return f"{v:.1f}"
@@ -275,6 +275,19 @@ def results_markdown(report: dict) -> str:
         for c in semi["cases"]:
             lines += [format_rows(summary_rows([c], report["methods"], c["case"]), "markdown", c["case"]), ""]
     return "\n".join(lines) + "\n"
+
+
+def merge_reports(reports: list[dict]) -> dict:
+    """One report from the reports of several shards of one suite (``--shard k/n`` runs)."""
+    first = reports[0]
+    cases = [c for r in reports for c in r["cases"]]
+    order = {c.name: i for i, c in enumerate(SUITES[first["suite"]]())}
+    cases.sort(key=lambda c: order.get(c["case"], len(order)))
+    semi = next((r["semi_real"] for r in reports if r.get("semi_real") and r["semi_real"].get("cases")),
+                first.get("semi_real"))
+    return {"suite": first["suite"], "methods": first["methods"], "cases": cases,
+            "failed": [f for r in reports for f in r.get("failed", [])],
+            "rows": summary_rows(cases, first["methods"], first["suite"]), "semi_real": semi}
 
 
 def _group(rows):

@@ -173,8 +173,17 @@ def _cmd_bench(args) -> int:
         if m not in METHODS:
             raise InputError(f"bench: unknown method {m!r} (one of {', '.join(METHODS)})", "bad_config")
     log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
-    report = run_suite(args.suite, args.methods, cache=args.cache, out_root=args.out, log=log,
-                       semi_real=not args.no_semi_real)
+    if args.merge:
+        from .bench import merge_reports
+        report = merge_reports([json.loads(Path(p).read_text()) for p in args.merge])
+    else:
+        try:
+            k, n = (int(v) for v in args.shard.split("/"))
+            assert 0 <= k < n
+        except (ValueError, AssertionError):
+            raise InputError(f"bench: --shard must be K/N with 0 <= K < N, not {args.shard!r}", "bad_config") from None
+        report = run_suite(args.suite, args.methods, cache=args.cache, out_root=args.out, log=log,
+                           semi_real=not args.no_semi_real, shard=(k, n))
     rows = list(report["rows"])
     semi = report.get("semi_real") or {}
     from .bench import summary_rows
@@ -265,6 +274,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--write", help="also write the markdown report (e.g. bench/RESULTS.md)")
     b.add_argument("--save-json", help="also write the full report (every pair) as JSON")
     b.add_argument("--no-semi-real", action="store_true", help="skip the cases from ../shared/data")
+    b.add_argument("--shard", default="0/1", help="K/N: run only the pairs i with i %% N == K (parallel runs)")
+    b.add_argument("--merge", nargs="+", help="merge --save-json reports of shards instead of running")
     b.add_argument("--quiet", action="store_true", help="no per-pair progress on stderr")
     b.set_defaults(func=_cmd_bench)
     r = sub.add_parser("eval-3rscan", help="run and score the methods on 3RScan rescans")
