@@ -23,7 +23,7 @@ from pipeline.synth import SynthConfig, make_pair, write_pair  # noqa: E402
 def main() -> int:
     target_s = 30.0
     with tempfile.TemporaryDirectory() as tmp:
-        pair = make_pair(3, SynthConfig(point_cloud=True, sample_spacing=0.028, num_views=120))
+        pair = make_pair(3, SynthConfig(point_cloud=True, sample_spacing=0.024, num_views=120))
         write_pair(pair, tmp)
         cfg = {"views": {"render_scale": 0.5}}  # the synthetic poses are 640 x 480: rendered at 320 x 240
         t0 = time.perf_counter()

@@ -112,6 +112,8 @@ class RegistrationConfig(_Strict):
         "detections", description="Match over the whole scene (paper) or, on each side, only near that "
         "side's initial detections (ours).")
     region_radius: float = Field(0.3, gt=0, description="With match_region='detections': radius (m) around them.")
+    max_keypoints: int = Field(8000, ge=10, description="At most this many points per side enter the "
+                               "matching (seeded uniform subsample; exact matching costs their product).")
     mutual: bool = Field(True, description="Keep only mutual nearest neighbours in descriptor space.")
     static_distance: float = Field(
         0.2, ge=0, description="Matches shorter than this (m) are static background (released code: 0.2).")

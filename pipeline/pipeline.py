@@ -163,13 +163,19 @@ class _Run:
             self.pose_source = "given"
         self.stage_time["views"] = time.perf_counter() - t1
         self._cache: dict = {}
+        self._nested: list[float] = []
 
     def _once(self, name, fn):
         if name not in self._cache:
             self.prog.stage(name.split(":")[0])
+            self._nested.append(0.0)
             t0 = time.perf_counter()
             self._cache[name] = fn()
-            self.stage_time[name] = time.perf_counter() - t0
+            elapsed = time.perf_counter() - t0
+            # a stage's own time: without the stages it computed on the way (they have their own)
+            self.stage_time[name] = elapsed - self._nested.pop()
+            if self._nested:
+                self._nested[-1] += elapsed
         return self._cache[name]
 
     def initial(self):

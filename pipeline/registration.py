@@ -1,6 +1,7 @@
 """Step 2: dominant rigid transforms from descriptor matches.
 
-1. Nearest neighbours in descriptor space (FAISS, exact L2) from reference to rescan,
+1. At most ``max_keypoints`` points per side (a seeded uniform subsample bounds the cost of
+   exact matching), then nearest neighbours in descriptor space (FAISS, exact L2) from reference to rescan,
    and back; with ``mutual`` only pairs that are each other's nearest neighbour survive
    (the released code's check compares an index with itself and never filters).
 2. Static filter: matches whose endpoints are closer than ``static_distance`` (m) are
@@ -187,12 +188,23 @@ def iterative_ransac(src: np.ndarray, dst: np.ndarray,
     return found[:config.top_k]
 
 
+def _keypoints(n: int, most: int, rng: np.random.Generator) -> np.ndarray:
+    """Sorted indices of at most ``most`` of ``n`` points (a seeded uniform subsample)."""
+    if n <= most:
+        return np.arange(n)
+    return np.sort(rng.choice(n, most, replace=False))
+
+
 def dominant_transforms(points_a: np.ndarray, desc_a: np.ndarray, points_b: np.ndarray,
                         desc_b: np.ndarray, config: RegistrationConfig | None = None
                         ) -> tuple[list[RigidTransform], dict]:
     """Step 2 end to end: match, filter, iterative RANSAC. Returns transforms and counts."""
     config = config or RegistrationConfig()
-    pairs = match_descriptors(desc_a, desc_b, config.mutual)
+    rng = np.random.default_rng(config.seed)
+    ia = _keypoints(len(desc_a), config.max_keypoints, rng)
+    ib = _keypoints(len(desc_b), config.max_keypoints, rng)
+    pairs = match_descriptors(desc_a[ia], desc_b[ib], config.mutual)
+    pairs = np.stack([ia[pairs[:, 0]], ib[pairs[:, 1]]], axis=1) if len(pairs) else pairs
     n_matches = len(pairs)
     pairs = static_filter(points_a, points_b, pairs, config.static_distance)
     transforms = iterative_ransac(points_a[pairs[:, 0]], points_b[pairs[:, 1]], config) if len(pairs) else []
