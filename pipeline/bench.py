@@ -277,6 +277,29 @@ def results_markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def report_from_results(suite: str, out_root: str | Path, cache: str | Path, methods: list[str] | None = None) -> dict:
+    """A report rebuilt from the result folders a run kept (``--out``): every pair of the suite
+    whose methods all have a result.json there (a run that was stopped still gives figures)."""
+    import json as _json
+    methods = list(methods or METHODS)
+    out_root, cache = Path(out_root), Path(cache)
+    per_case, missing = [], []
+    for case in SUITES[suite]():
+        gt = cache / case.name / "ground_truth"
+        dirs = {m: out_root / case.name / m for m in methods}
+        if not gt.is_dir() or not all((d / "result.json").is_file() for d in dirs.values()):
+            missing.append(case.name)
+            continue
+        truth = load_objects(gt)
+        res = {m: {"eval": evaluate_pair(load_objects(d), truth),
+                   "seconds": float(_json.loads((d / "result.json").read_text())["timings_s"]["total"])}
+               for m, d in dirs.items()}
+        per_case.append({"case": case.name, "scenario": case.scenario, "kind": case.kind, "results": res})
+    failed = [f"{n}: not run" for n in missing]
+    return {"suite": suite, "methods": methods, "cases": per_case, "failed": failed,
+            "rows": summary_rows(per_case, methods, suite), "semi_real": None}
+
+
 def merge_reports(reports: list[dict]) -> dict:
     """One report from the reports of several shards of one suite (``--shard k/n`` runs)."""
     first = reports[0]

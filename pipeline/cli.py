@@ -173,9 +173,13 @@ def _cmd_bench(args) -> int:
         if m not in METHODS:
             raise InputError(f"bench: unknown method {m!r} (one of {', '.join(METHODS)})", "bad_config")
     log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
-    if args.merge:
-        from .bench import merge_reports
-        report = merge_reports([json.loads(Path(p).read_text()) for p in args.merge])
+    if args.merge or args.from_results:
+        from .bench import merge_reports, report_from_results
+        reports = [json.loads(Path(p).read_text()) for p in args.merge or []]
+        if args.from_results:
+            reports.insert(0, report_from_results(args.suite, args.from_results, args.cache or "var/bench-cache",
+                                                  args.methods))
+        report = merge_reports(reports)
     else:
         try:
             k, n = (int(v) for v in args.shard.split("/"))
@@ -276,6 +280,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--no-semi-real", action="store_true", help="skip the cases from ../shared/data")
     b.add_argument("--shard", default="0/1", help="K/N: run only the pairs i with i %% N == K (parallel runs)")
     b.add_argument("--merge", nargs="+", help="merge --save-json reports of shards instead of running")
+    b.add_argument("--from-results", help="instead of running: score the result folders a run kept (--out) "
+                   "for the pairs it finished")
     b.add_argument("--quiet", action="store_true", help="no per-pair progress on stderr")
     b.set_defaults(func=_cmd_bench)
     r = sub.add_parser("eval-3rscan", help="run and score the methods on 3RScan rescans")
