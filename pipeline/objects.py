@@ -107,6 +107,18 @@ def _voxel_keys(points: np.ndarray, voxel: float) -> list:
     return list(map(tuple, np.floor(points / voxel).astype(np.int64)))
 
 
+MAX_COLOR_DIFFERENCE = 0.12   # largest difference of mean colour (per channel, [0, 1]) of one object's sides
+
+
+def colours_agree(ref_colors: np.ndarray | None, ia: np.ndarray, res_colors: np.ndarray | None,
+                  ib: np.ndarray, tolerance: float = MAX_COLOR_DIFFERENCE) -> bool:
+    """Do reference points ``ia`` and rescan points ``ib`` have the same mean colour (every
+    channel within ``tolerance``)? True when either scan has no colour."""
+    if ref_colors is None or res_colors is None:
+        return True
+    return bool(np.abs(ref_colors[ia].mean(axis=0) - res_colors[ib].mean(axis=0)).max() <= tolerance)
+
+
 def _share_within(src: np.ndarray, tree: cKDTree, d: float) -> float:
     if len(src) == 0:
         return 0.0
@@ -115,7 +127,6 @@ def _share_within(src: np.ndarray, tree: cKDTree, d: float) -> float:
 
 
 ICP_POINTS = 3000
-MAX_COLOR_DIFFERENCE = 0.12   # largest difference of mean colour (per channel, [0, 1]) of one object's sides
 
 
 def _icp(src: np.ndarray, dst: np.ndarray, init: np.ndarray, dist: float, iters: int) -> np.ndarray:
@@ -242,11 +253,8 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
     for _, (ca, cb) in scored:
         if ca in partnered or cb in partnered:
             continue
-        if ref_colors is not None and res_colors is not None:
-            col_a = ref_colors[ri[comp_a == ca]].mean(axis=0)
-            col_b = res_colors[si[comp_b == cb]].mean(axis=0)
-            if np.abs(col_a - col_b).max() > MAX_COLOR_DIFFERENCE:
-                continue
+        if not colours_agree(ref_colors, ri[comp_a == ca], res_colors, si[comp_b == cb]):
+            continue
         partnered.update((ca, cb))
         uf.union(ca, cb)
     # link (b) by overlap: a reference and a rescan component sharing voxels (small motions,
@@ -383,10 +391,8 @@ def _pair_one_sided(cands: list, ref_points: np.ndarray, res_points: np.ndarray,
             ratio = len(a) / len(b)
             if not (0.5 <= ratio <= 2.0 and 0.7 <= ea / max(eb, 1e-6) <= 1.4):
                 continue
-            if ref_colors is not None and res_colors is not None:
-                ca, cb = ref_colors[cands[i][0]].mean(axis=0), res_colors[cands[j][1]].mean(axis=0)
-                if np.abs(ca - cb).max() > max_color_difference:
-                    continue
+            if not colours_agree(ref_colors, cands[i][0], res_colors, cands[j][1], max_color_difference):
+                continue
             m, fit = fit_rigid(a, b, yaw_candidates(a, b), config)
             if m is not None and fit >= config.moved_fitness:
                 scored.append((fit, i, j))

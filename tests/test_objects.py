@@ -4,6 +4,8 @@ symmetry-aware transform error of pipeline/metrics.py."""
 from __future__ import annotations
 
 import numpy as np
+
+from pipeline.io import transform_points
 import pytest
 
 from pipeline.metrics import rotation_error_deg, self_symmetries, transform_error
@@ -22,7 +24,7 @@ def _yaw(deg, about):
 
 
 def _apply(m, p):
-    return p @ m[:3, :3].T + m[:3, 3]
+    return transform_points(m, p)
 
 
 def _box_points(size, centre, spacing, rng, bottom=False):

@@ -7,6 +7,8 @@ import importlib
 import itertools
 
 import numpy as np
+
+from pipeline.io import transform_points
 import pytest
 from scipy.spatial import cKDTree
 
@@ -33,7 +35,7 @@ def _yaw(deg, about=(0.0, 0.0, 0.0)):
 
 
 def _apply(m, p):
-    return p @ m[:3, :3].T + m[:3, 3]
+    return transform_points(m, p)
 
 
 def _clusters(centres, n=30, half=0.03, seed=0):
