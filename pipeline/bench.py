@@ -119,14 +119,30 @@ def run_case(folder: Path, methods: list[str], out_root: Path | None = None, con
             with tempfile.TemporaryDirectory() as tmp:
                 r.write(tmp)
                 pred = load_objects(tmp)
-        out[m] = {"eval": evaluate_pair(pred, truth), "seconds": float(r.timings_s["total"])}
+        out[m] = {"eval": evaluate_pair(pred, truth), "seconds": float(r.timings_s["total"]),
+                  **descriptor_cost(r.timings_s, r.inputs)}
     return out
+
+
+def descriptor_cost(timings_s: dict, inputs: dict) -> dict:
+    """{"descriptor_seconds", "described_points"} of a result that computed descriptors, else {}."""
+    d = inputs.get("descriptor")
+    if not d or "descriptors" not in timings_s:
+        return {}
+    return {"descriptor_seconds": float(timings_s["descriptors"]), "described_points": int(d["points"])}
 
 
 def run_suite(suite: str, methods: list[str] | None = None, cache: str | Path | None = None,
               out_root: str | Path | None = None, log: Callable[[str], None] | None = None,
-              semi_real: bool = True, data_root: str | Path | None = None, shard: tuple[int, int] = (0, 1)) -> dict:
-    """Run a suite; returns {"suite", "methods", "cases": [...], "rows": [...], "semi_real": ...}."""
+              semi_real: bool = True, data_root: str | Path | None = None, shard: tuple[int, int] = (0, 1),
+              config=None) -> dict:
+    """Run a suite; returns {"suite", "methods", "descriptor", "cases": [...], "rows": [...], "semi_real": ...}.
+
+    ``config`` (a :class:`~pipeline.config.PipelineConfig`, dict or path; None = defaults) is used
+    for every pair, e.g. ``{"descriptor": {"name": "dgcnn"}}`` for the descriptor comparison.
+    """
+    from .pipeline import _as_config
+    cfg = _as_config(config)
     methods = list(methods or METHODS)
     cache = Path(cache or os.environ.get("OCM_BENCH_CACHE", "var/bench-cache"))
     cache.mkdir(parents=True, exist_ok=True)
@@ -137,7 +153,7 @@ def run_suite(suite: str, methods: list[str] | None = None, cache: str | Path | 
         t0 = time.perf_counter()
         folder = prepare_case(case, cache)
         try:
-            res = run_case(folder, methods, out_root)
+            res = _label(run_case(folder, methods, out_root, cfg), cfg.descriptor.name)
         except Exception as exc:  # one broken pair is reported, the suite goes on
             if log:
                 log(f"[{i + 1}/{len(cases)}] {case.name}: FAILED {type(exc).__name__}: {exc}")
@@ -152,9 +168,24 @@ def run_suite(suite: str, methods: list[str] | None = None, cache: str | Path | 
     semi = None
     if semi_real:
         from .semireal import semi_real_cases
-        semi = semi_real_cases(methods, data_root, cache, out_root, log)
-    return {"suite": suite, "methods": methods, "cases": per_case, "failed": failed,
+        semi = semi_real_cases(methods, data_root, cache, out_root, log, cfg)
+        for c in semi.get("cases", []):
+            c["results"] = _label(c["results"], cfg.descriptor.name)
+    methods = [variant(m, cfg.descriptor.name) for m in methods]
+    return {"suite": suite, "methods": methods, "descriptor": cfg.descriptor.name, "cases": per_case, "failed": failed,
             "rows": summary_rows(per_case, methods, suite), "semi_real": semi}
+
+
+DEFAULT_DESCRIPTOR = "fpfh"
+
+
+def variant(method: str, descriptor: str) -> str:
+    """The method's name in a report: ``ours`` with the default descriptor, ``ours+dgcnn`` otherwise."""
+    return method if descriptor == DEFAULT_DESCRIPTOR else f"{method}+{descriptor}"
+
+
+def _label(results: dict, descriptor: str) -> dict:
+    return {variant(m, descriptor): r for m, r in results.items()}
 
 
 def _f(v) -> str:
@@ -172,6 +203,9 @@ def summary_rows(per_case: list[dict], methods: list[str], suite: str, label: st
         secs = [c["results"][m]["seconds"] for c in per_case if m in c["results"]]
         row = {"method": m, "suite": label or suite, **{k: v for k, v in agg.items()}}
         row["seconds"] = sum(secs) / len(secs)
+        cost = [c["results"][m] for c in per_case if "described_points" in c["results"].get(m, {})]
+        npts = sum(r["described_points"] for r in cost)
+        row["descriptor_s_per_100k"] = (1e5 * sum(r["descriptor_seconds"] for r in cost) / npts) if npts else None
         rows.append(row)
     return rows
 
@@ -184,13 +218,15 @@ def scenario_rows(per_case: list[dict], methods: list[str]) -> list[dict]:
 
 
 JSON_KEYS = ("method", "suite", "mean_iou", "discovery", "discovery_cc", "recall", "precision", "fp_objects",
-             "seconds")
+             "seconds", "transform_recall_10cm_10deg", "transform_recall_20cm_20deg", "median_translation_error_m",
+             "median_rotation_error_deg", "descriptor_s_per_100k")
 TABLE_COLUMNS = [("method", "method"), ("suite", "suite"), ("mean_iou", "mIoU"), ("discovery", "disc"), ("discovery_cc", "disc_cc"),
                  ("recall", "recall"), ("precision", "prec"), ("accuracy", "acc@1cm"), ("completeness", "comp@1cm"),
                  ("transform_recall_10cm_10deg", "T@10"), ("transform_recall_20cm_20deg", "T@20"),
                  ("median_translation_error_m", "t_err m"), ("median_rotation_error_deg", "r_err deg"),
                  ("type_accuracy", "type"), ("fp_objects", "fp/pair"), ("nochange_false_volume_m3", "nc fp m3"),
-                 ("nochange_clean_share", "nc clean"), ("seconds", "s/pair")]
+                 ("nochange_clean_share", "nc clean"), ("seconds", "s/pair"),
+                 ("descriptor_s_per_100k", "desc s/100k")]
 
 
 def _cell(v, key) -> str:
@@ -198,7 +234,7 @@ def _cell(v, key) -> str:
         return "-"
     if key in ("method", "suite"):
         return str(v)
-    if key == "seconds":
+    if key in ("seconds", "descriptor_s_per_100k"):
         return f"{v:.1f}"
     if key in ("median_translation_error_m", "nochange_false_volume_m3"):
         return f"{v:.3f}"
@@ -265,6 +301,7 @@ def results_markdown(report: dict) -> str:
              "## Per scenario", ""]
     for row_group in _group(scenario_rows(report["cases"], report["methods"])):
         lines += [format_rows(row_group, "markdown", row_group[0]["suite"]), ""]
+    lines += descriptor_section(report)
     lines += ["## Semi-real cases (../shared/data)", ""]
     semi = report.get("semi_real")
     if not semi or not semi.get("cases"):
@@ -275,6 +312,44 @@ def results_markdown(report: dict) -> str:
         for c in semi["cases"]:
             lines += [format_rows(summary_rows([c], report["methods"], c["case"]), "markdown", c["case"]), ""]
     return "\n".join(lines) + "\n"
+
+
+DESCRIPTOR_COLUMNS = [("method", "method"), ("suite", "pairs"), ("transform_recall_10cm_10deg", "T@10"),
+                      ("transform_recall_20cm_20deg", "T@20"), ("median_translation_error_m", "t_err m"),
+                      ("median_rotation_error_deg", "r_err deg"), ("mean_iou", "mIoU"), ("discovery", "disc"),
+                      ("descriptor_s_per_100k", "desc s/100k"), ("seconds", "s/pair")]
+
+
+def descriptor_rows(report: dict) -> list[dict]:
+    """For each method run with several descriptors (``ours``, ``ours+dgcnn``, ...): one row per
+    variant over the synthetic pairs that every variant finished (a like-for-like comparison)."""
+    rows = []
+    bases = dict.fromkeys(m.split("+")[0] for m in report["methods"])
+    for base in bases:
+        variants = [m for m in report["methods"] if m.split("+")[0] == base]
+        if len(variants) < 2:
+            continue
+        common = [c for c in report["cases"] if all(v in c["results"] for v in variants)]
+        rows += summary_rows(common, variants, f"{len(common)} synthetic")
+        semi = (report.get("semi_real") or {}).get("cases", [])
+        common_semi = [c for c in semi if all(v in c["results"] for v in variants)]
+        if common_semi:
+            rows += summary_rows(common_semi, variants, f"{len(common_semi)} semi-real")
+    return rows
+
+
+def descriptor_section(report: dict) -> list[str]:
+    rows = descriptor_rows(report)
+    if not rows:
+        return []
+    heads = [h for _, h in DESCRIPTOR_COLUMNS]
+    lines = ["## Descriptors: FPFH (default) against DGCNN", "",
+             "Transform recall and median errors of the recovered transforms, each variant on the same pairs; "
+             "desc s/100k = seconds of the descriptor stage per 100k described points (both sides) on this "
+             "machine.", "", "| " + " | ".join(heads) + " |", "|" + "|".join("---" for _ in heads) + "|"]
+    lines += ["| " + " | ".join(_cell(r.get(k), k if k != "suite" else "method") for k, _ in DESCRIPTOR_COLUMNS)
+              + " |" for r in rows]
+    return lines + [""]
 
 
 def report_from_results(suite: str, out_root: str | Path, cache: str | Path, methods: list[str] | None = None) -> dict:
@@ -291,11 +366,15 @@ def report_from_results(suite: str, out_root: str | Path, cache: str | Path, met
             missing.append(case.name)
             continue
         truth = load_objects(gt)
-        res = {m: {"eval": evaluate_pair(load_objects(d), truth),
-                   "seconds": float(_json.loads((d / "result.json").read_text())["timings_s"]["total"])}
-               for m, d in dirs.items()}
+        res = {}
+        for m, d in dirs.items():
+            rj = _json.loads((d / "result.json").read_text())
+            name = variant(m, rj.get("config", {}).get("descriptor", {}).get("name", DEFAULT_DESCRIPTOR))
+            res[name] = {"eval": evaluate_pair(load_objects(d), truth), "seconds": float(rj["timings_s"]["total"]),
+                         **descriptor_cost(rj["timings_s"], rj.get("inputs", {}))}
         per_case.append({"case": case.name, "scenario": case.scenario, "kind": case.kind, "results": res})
     failed = [f"{n}: not run" for n in missing]
+    methods = list(dict.fromkeys(m for c in per_case for m in c["results"])) or methods
     return {"suite": suite, "methods": methods, "cases": per_case, "failed": failed,
             "rows": summary_rows(per_case, methods, suite), "semi_real": None}
 
@@ -303,14 +382,27 @@ def report_from_results(suite: str, out_root: str | Path, cache: str | Path, met
 def merge_reports(reports: list[dict]) -> dict:
     """One report from the reports of several shards of one suite (``--shard k/n`` runs)."""
     first = reports[0]
-    cases = [c for r in reports for c in r["cases"]]
+    methods = list(dict.fromkeys(m for r in reports for m in r["methods"]))
+    cases = _merge_cases(c for r in reports for c in r["cases"])
     order = {c.name: i for i, c in enumerate(SUITES[first["suite"]]())}
     cases.sort(key=lambda c: order.get(c["case"], len(order)))
-    semi = next((r["semi_real"] for r in reports if r.get("semi_real") and r["semi_real"].get("cases")),
-                first.get("semi_real"))
-    return {"suite": first["suite"], "methods": first["methods"], "cases": cases,
+    semis = [r["semi_real"] for r in reports if r.get("semi_real") and r["semi_real"].get("cases")]
+    semi = ({"cases": _merge_cases(c for s in semis for c in s["cases"]), "note": semis[0].get("note", "")}
+            if semis else first.get("semi_real"))
+    return {"suite": first["suite"], "methods": methods, "cases": cases,
             "failed": [f for r in reports for f in r.get("failed", [])],
-            "rows": summary_rows(cases, first["methods"], first["suite"]), "semi_real": semi}
+            "rows": summary_rows(cases, methods, first["suite"]), "semi_real": semi}
+
+
+def _merge_cases(cases) -> list[dict]:
+    """Cases of several reports, one per pair: the results of every method (variant) that ran on it."""
+    out: dict[str, dict] = {}
+    for c in cases:
+        if c["case"] in out:
+            out[c["case"]]["results"].update(c["results"])
+        else:
+            out[c["case"]] = {**c, "results": dict(c["results"])}
+    return list(out.values())
 
 
 def _group(rows):

@@ -186,8 +186,12 @@ def _cmd_bench(args) -> int:
             assert 0 <= k < n
         except (ValueError, AssertionError):
             raise InputError(f"bench: --shard must be K/N with 0 <= K < N, not {args.shard!r}", "bad_config") from None
+        cfg = _load_config(args.config, {"descriptor.name": args.descriptor} if args.descriptor else {})
+        if cfg.descriptor.name != "fpfh":   # missing weights fail here, once, not on every pair
+            from .features import get_descriptor
+            get_descriptor(cfg.descriptor)
         report = run_suite(args.suite, args.methods, cache=args.cache, out_root=args.out, log=log,
-                           semi_real=not args.no_semi_real, shard=(k, n))
+                           semi_real=not args.no_semi_real, shard=(k, n), config=cfg)
     rows = list(report["rows"])
     semi = report.get("semi_real") or {}
     from .bench import summary_rows
@@ -272,6 +276,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--suite", choices=["quick", "full", "semi-real"], default="quick",
                    help="quick: 6 synthetic pairs, full: 34; both add the semi-real cases; semi-real: those alone")
     b.add_argument("--methods", nargs="+", help="methods to run (default: all)")
+    b.add_argument("--descriptor", choices=["fpfh", "dgcnn"],
+                   help="override descriptor.name; a non-default descriptor names its rows METHOD+DESCRIPTOR "
+                   "(merge with an FPFH run for the descriptor table)")
+    b.add_argument("--config", help="JSON configuration for every pair (see `ocm config`)")
     b.add_argument("--format", choices=["table", "json", "markdown"], default="table")
     b.add_argument("--cache", help="folder for the generated pairs (default var/bench-cache)")
     b.add_argument("--out", help="keep every result folder under this folder")

@@ -219,6 +219,7 @@ class _Run:
             if hasattr(descriptor, "with_frame"):  # descriptors with room-normalised inputs share one frame
                 descriptor = descriptor.with_frame(thinned[0][0], thinned[1][0])
             sides = []
+            self.described_points = 0   # points the descriptor ran on, both sides (for s per 100k points)
             dets = (initial.reference_points, initial.rescan_points)
             context = getattr(descriptor, "context_radius", None)  # None: needs the whole scan
             for k, ((pts, cols), det_pts) in enumerate(zip(thinned, dets)):
@@ -238,6 +239,7 @@ class _Run:
                     continue
                 normals = oriented_normals(pts, cfg.descriptor.normal_radius, eyes)
                 desc = descriptor.describe(pts, cols, normals)
+                self.described_points += len(pts)
                 sides.append((pts[keep], desc[keep]))
                 self.prog.report(0.5 * (k + 1))
             return sides
@@ -333,6 +335,8 @@ def run_methods(reference: str | Path | Scan, rescan: str | Path | Scan, methods
                   "initial_points": {"reference": int(len(initial.reference_points)),
                                      "rescan": int(len(initial.rescan_points))},
                   **match_stats}
+        if "descriptors" in used:
+            inputs["descriptor"] = {"name": cfg.descriptor.name, "points": int(run.described_points)}
         stages = {}
         if keep_stages:
             stages = {"initial_reference": (initial.reference_points, None),

@@ -183,7 +183,7 @@ def build_kitchen_case(root: Path, folder: Path) -> Path | None:
     return folder
 
 
-def semi_real_cases(methods, data_root=None, cache=None, out_root=None, log=None) -> dict:
+def semi_real_cases(methods, data_root=None, cache=None, out_root=None, log=None, config=None) -> dict:
     """Run the semi-real cases that the data allows: {"cases": [per-case dicts], "note": str}."""
     from .bench import run_case
     root = Path(data_root) if data_root else default_data_root()
@@ -207,7 +207,7 @@ def semi_real_cases(methods, data_root=None, cache=None, out_root=None, log=None
                 notes.append(f"{name}: skipped, the data did not give a case")
                 continue
         try:
-            res = run_case(folder, list(methods), Path(out_root) if out_root else None)
+            res = run_case(folder, list(methods), Path(out_root) if out_root else None, config)
         except Exception as exc:  # reported, the others go on
             notes.append(f"{name}: FAILED {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
             if log:

@@ -42,3 +42,41 @@ def test_formats():
                            "semi_real": {"cases": [], "note": "semi-real cases skipped: /x is absent"}})
     for needle in ("date:", "machine:", "commit:", "semi-real cases skipped"):
         assert needle in md
+
+
+def _case(name: str, method: str, t_err: float, desc_s: float, points: int) -> dict:
+    """A pair on which ``method`` recovered one transform ``t_err`` m off (of one moved object)."""
+    import numpy as np
+    g = np.random.default_rng(1).uniform(0, 1, (200, 3))
+    shift = np.eye(4)
+    shift[0, 3] = 1.0
+    off = shift.copy()
+    off[0, 3] += t_err
+    truth = [EvalObject("moved", shift, g, g + [1.0, 0, 0])]
+    pred = [EvalObject("moved", off, g, g + [1.0, 0, 0])]
+    return {"case": name, "scenario": "x", "kind": "synthetic",
+            "results": {method: {"eval": evaluate_pair(pred, truth), "seconds": 3.0,
+                                 "descriptor_seconds": desc_s, "described_points": points}}}
+
+
+def test_descriptor_comparison_merges_runs_by_pair():
+    from pipeline.bench import descriptor_rows, merge_reports, summary_rows, variant
+    assert variant("ours", "fpfh") == "ours" and variant("ours", "dgcnn") == "ours+dgcnn"
+    fp = {"suite": "quick", "methods": ["ours"], "semi_real": None, "failed": [],
+          "cases": [_case("a-1", "ours", 0.15, 1.0, 50_000), _case("b-1", "ours", 0.01, 1.0, 50_000)]}
+    dg = {"suite": "quick", "methods": ["ours+dgcnn"], "semi_real": None, "failed": [],
+          "cases": [_case("a-1", "ours+dgcnn", 0.02, 20.0, 50_000)]}       # only one pair finished
+    for r in (fp, dg):
+        r["rows"] = summary_rows(r["cases"], r["methods"], "quick")
+    merged = merge_reports([fp, dg])
+    assert merged["methods"] == ["ours", "ours+dgcnn"]
+    assert len(merged["cases"]) == 2 and set(merged["cases"][0]["results"]) == {"ours", "ours+dgcnn"}
+    rows = {r["method"]: r for r in descriptor_rows(merged)}
+    # like for like: only pair a-1, where FPFH missed (15 cm > 10 cm) and DGCNN did not
+    assert rows["ours"]["suite"] == "1 synthetic"
+    assert rows["ours"]["transform_recall_10cm_10deg"] == 0.0
+    assert rows["ours+dgcnn"]["transform_recall_10cm_10deg"] == 1.0
+    assert abs(rows["ours+dgcnn"]["descriptor_s_per_100k"] - 40.0) < 1e-9     # 20 s on 50k points
+    assert abs(summary_rows(fp["cases"], ["ours"], "q")[0]["descriptor_s_per_100k"] - 2.0) < 1e-9
+    md = results_markdown(merged)
+    assert "## Descriptors: FPFH (default) against DGCNN" in md and "| ours+dgcnn | 1 synthetic |" in md

@@ -122,3 +122,13 @@ def test_unchanged_pair_runs_and_finds_nothing(files, tmp_path):
     assert res["inputs"]["poses"] == "generated" and res["inputs"]["views"] > 0
     assert "render" in p.stderr and "%" in p.stderr   # the progress bar shows the stages
     assert (tmp_path / "out" / "changes.ply").is_file()
+
+
+def test_bench_with_dgcnn_and_no_weights_fails_once_before_any_pair(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k not in ("OCM_TRACEBACK", "OCM_DGCNN_WEIGHTS")}
+    p = subprocess.run([*OCM, "bench", "--suite", "quick", "--descriptor", "dgcnn", "--no-semi-real",
+                        "--cache", str(tmp_path / "cache")], capture_output=True, text=True, env=env, timeout=300)
+    assert p.returncode == 2, (p.returncode, p.stderr)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "OCM_DGCNN_WEIGHTS" in lines[0], p.stderr
+    assert not any((tmp_path / "cache").glob("*/reference.ply"))     # no pair was generated
