@@ -1,7 +1,10 @@
 """Step 4: from changed points to objects with a change type and a transform.
 
 1. **Fuse.** The changed points of each side (points of changed supervoxels) are put on a
-   ``voxel_size`` grid (10 cm, as the paper) and split into 26-connected components.
+   ``voxel_size`` grid (10 cm, as the paper) and split into 26-connected components. A
+   component that several components of the other side land on by the dominant
+   transforms (objects apart in one scan, touching in the other) is split by which of them
+   explains each point (:func:`split_by_partners`).
 2. **Link.** A reference and a rescan component are one object when a dominant transform
    T carries at least half of each onto the other (each component takes its best partner
    only, and their colours must agree), or when they share at least ``overlap_link`` of the
@@ -224,8 +227,15 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
         return []
     # components per side; reference components are 0..na-1, rescan ones na..na+nb-1
     comp_a = voxel_components(a_all, config.voxel_size)
+    comp_b = voxel_components(b_all, config.voxel_size)
+    if len(a_all) and len(b_all) and transforms:
+        # objects touching on one side and apart on the other: split such a component
+        # by the partner (and transform) that explains each of its points
+        inverses = [np.linalg.inv(t) for t in transforms]
+        comp_b = split_by_partners(b_all, comp_b, a_all, comp_a, list(transforms), config)
+        comp_a = split_by_partners(a_all, comp_a, b_all, comp_b, inverses, config)
     na = int(comp_a.max()) + 1 if len(comp_a) else 0
-    comp_b = voxel_components(b_all, config.voxel_size) + na
+    comp_b = comp_b + na
     n_comp = na + (int(comp_b.max()) + 1 - na if len(comp_b) else 0)
     uf = _UnionFind(n_comp)
     d = config.icp_distance
@@ -351,6 +361,66 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
         objects.append(ChangedObject(len(objects), change, round(float(np.clip(score, 0, 1)), 4),
                                      matrix, side_a, side_b))
     return objects
+
+
+def split_by_partners(points: np.ndarray, comp: np.ndarray, other: np.ndarray, other_comp: np.ndarray,
+                      to_this_side: list[np.ndarray], config: ObjectsConfig) -> np.ndarray:
+    """Split components of one side that several components of the other side land on.
+
+    Several objects that moved apart in one scan may touch in the other and form one
+    component there. For every component ``o`` of the other side and every transform ``T``
+    (4x4, other side -> this side), ``T`` carries ``o`` onto a component ``c`` of this side
+    when at least half of ``o``'s points land within ``icp_distance`` of ``c``. A component
+    that two or more other-side components land on (by the same or different transforms) is
+    split: each of its points goes to the landed partner nearest to it, when within
+    ``icp_distance``; the points no partner explains go with their nearest explained point.
+    The split is kept only when at least two parts have ``min_points`` points and the
+    partners explain at least half of the component.
+
+    points (N, 3), comp (N,) int labels 0..; other (M, 3), other_comp (M,) int labels.
+    Returns (N,) int labels 0.. (a refinement of ``comp``).
+    """
+    d = config.icp_distance
+    if not len(points) or not len(other):
+        return comp
+    tree = cKDTree(points)
+    n_comp = int(comp.max()) + 1
+    landings: dict[int, dict[int, list[np.ndarray]]] = {}   # this-side component -> partner -> landed points
+    for o in np.unique(other_comp):
+        src = other[other_comp == o]
+        if len(src) < config.min_points:
+            continue
+        for t in to_this_side:
+            moved = transform_points(t, src)
+            dist, j = tree.query(moved, distance_upper_bound=d)
+            ok = np.isfinite(dist)
+            hits = np.bincount(comp[j[ok]], minlength=n_comp) / len(src)
+            for c in np.flatnonzero(hits >= 0.5):
+                landings.setdefault(int(c), {}).setdefault(int(o), []).append(moved)
+    out = comp.copy()
+    next_label = n_comp
+    for c, partners in landings.items():
+        if len(partners) < 2:      # one partner (by one or more transforms): nothing to split
+            continue
+        idx = np.flatnonzero(comp == c)
+        pts = points[idx]
+        parts = [np.concatenate(sets) for sets in partners.values()]
+        dist = np.stack([cKDTree(p).query(pts, distance_upper_bound=d)[0] for p in parts])
+        label = np.argmin(dist, axis=0)
+        explained = np.isfinite(dist.min(axis=0))
+        if explained.sum() < 0.5 * len(idx):
+            continue
+        counts = np.bincount(label[explained], minlength=len(parts))
+        if (counts >= config.min_points).sum() < 2:
+            continue
+        if not explained.all():   # the rest goes with its nearest explained point
+            _, near = cKDTree(pts[explained]).query(pts[~explained])
+            label[~explained] = label[explained][near]
+        for k in np.unique(label)[1:]:
+            out[idx[label == k]] = next_label
+            next_label += 1
+    _, out = np.unique(out, return_inverse=True)
+    return out.astype(comp.dtype, copy=False)
 
 
 def _overlap(a: np.ndarray, b: np.ndarray, config: ObjectsConfig) -> bool:

@@ -118,6 +118,40 @@ def test_moved_box_is_one_moved_object_with_its_transform(moved_scene, given):
     assert o.id == 0
 
 
+@pytest.mark.parametrize("touch_in", ["rescan", "reference"])
+def test_three_boxes_apart_on_one_side_touching_on_the_other_are_three_moved_objects(touch_in):
+    """Three boxes far apart in one scan stand side by side (5 mm gaps) in the other: one
+    component there, split by which box's transform explains each point."""
+    rng = np.random.default_rng(3)
+    floor = _floor(0.04, size=5.0)
+    size = (0.4, 0.3, 0.4)
+    apart = [np.array([0.6, 0.6, 0.2]), np.array([4.2, 0.8, 0.2]), np.array([2.5, 4.3, 0.2])]
+    touching = [np.array([2.0 + 0.405 * k, 2.2, 0.2]) for k in range(3)]
+    moves, src, dst = [], [], []
+    for k, (a, b) in enumerate(zip(apart, touching)):
+        m = _yaw(0.0, a)
+        m[:3, 3] += b - a                       # a pure translation: touching boxes stay axis-aligned
+        moves.append(m)
+        src.append(_box_points(size, a, 0.02, rng))
+        dst.append(_apply(m, _box_points(size, a, 0.02, rng)))
+    ref = np.concatenate([floor, *src])
+    res = np.concatenate([floor, *dst])
+    flags = np.r_[np.zeros(len(floor), bool), np.ones(len(ref) - len(floor), bool)]
+    if touch_in == "reference":                 # the same scene the other way round
+        ref, res = res, ref
+        moves = [np.linalg.inv(m) for m in moves]
+        src, dst = dst, src
+    assert len(np.unique(voxel_components((res if touch_in == "rescan" else ref)[flags], 0.1))) == 1
+    objs = extract_objects(ref, None, flags, res, None, flags.copy(), moves)
+    assert sorted(o.change for o in objs) == ["moved"] * 3, [o.change for o in objs]
+    for o in objs:      # each object is one box on both sides, with that box's motion
+        k = int(np.argmin([np.linalg.norm(o.reference.points.mean(axis=0) - p.mean(axis=0)) for p in src]))
+        assert np.linalg.norm(o.rescan.points.mean(axis=0) - dst[k].mean(axis=0)) < 0.03
+        te, _ = _errors(o.transform, moves[k], src[k])
+        assert te < 0.01
+        assert abs(len(o.rescan.index) - len(dst[k])) < 0.05 * len(dst[k])
+
+
 def test_removed_and_added_boxes(moved_scene):
     ref, ref_changed, res, res_changed, t, box_a = moved_scene
     n_floor = int((~ref_changed).sum())
