@@ -172,6 +172,12 @@ class ObjectsConfig(_Strict):
     min_absent: float = Field(0.25, ge=0, le=1, description="Objects whose absent share is below this are "
                               "explained without change and dropped.")
     min_motion: float = Field(0.03, ge=0, description="A transform moving no point more than this (m) is no motion.")
+    fit_on_scene: bool = Field(True, description="Fit and score a two-sided object's rigid motion against "
+                               "all points of both scans around it, not only the changed ones.")
+    merge_distance: float = Field(0.5, ge=0, description="With grow_moved: moved objects with one motion whose "
+                                  "points lie this close (m) are parts of one object and merged.")
+    grow_moved: bool = Field(True, description="Grow a moved object by the points of its extent that its motion "
+                             "explains (after a small motion most of it is consistent with no motion too).")
     side_min_share: float = Field(
         0.15, ge=0, le=1, description="A side with less than this share of the object's points counts as absent.")
 

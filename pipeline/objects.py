@@ -25,7 +25,16 @@
    Points of a moved object that its motion does not explain (farther than twice
    ``icp_distance`` from the other side's changed points once moved) leave it: those the other scan explains
    without motion are static surroundings, the others are split off into objects of their
-   own (a moved object touching an added one gives two objects).
+   own (a moved object touching an added one gives two objects). The motion is fitted and
+   scored against all points of both scans around the object (``fit_on_scene``), not only
+   the changed ones: after a small move the changed points are slabs, which a half turn or
+   a jump explains as well as the true motion; among equally good fits the smallest motion
+   is taken.
+3b. **Make whole** (``grow_moved``). Moved objects with one motion within ``merge_distance``
+   of each other are parts of one object (its front and back after a small move) and are
+   merged; each moved object then takes every point of its extent (its footprint-aligned
+   box, above the floor) that its motion explains, but no point of another object, and its
+   transform is refined by ICP on the whole object.
 4. **Filter.** Objects with fewer than ``min_points`` points, a bounding-box diagonal under
    ``min_extent``, or thinner than ``min_thickness`` (a flat patch: a hole in one scan
    that the other scan fills) are dropped, and so are objects the other scan explains
@@ -132,14 +141,15 @@ def _share_within(src: np.ndarray, tree: cKDTree, d: float) -> float:
 ICP_POINTS = 3000
 
 
-def _icp(src: np.ndarray, dst: np.ndarray, init: np.ndarray, dist: float, iters: int) -> np.ndarray:
+def _icp(src: np.ndarray, dst: np.ndarray, init: np.ndarray, dist: float, iters: int,
+         coarse: bool = True) -> np.ndarray:
     a = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src))
     b = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(dst))
     est = o3d.pipelines.registration.TransformationEstimationPointToPoint()
     crit = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iters)
     # coarse-to-fine: a wide first pass pulls a rough candidate in, the tight one refines
     t = init
-    for d in (3 * dist, dist):
+    for d in ((3 * dist, dist) if coarse else (dist,)):
         t = o3d.pipelines.registration.registration_icp(a, b, d, t, est, crit).transformation
     return np.asarray(t)
 
@@ -160,16 +170,29 @@ def yaw_candidates(src: np.ndarray, dst: np.ndarray, steps: int = 12) -> list[np
 
 
 def fit_rigid(src: np.ndarray, dst: np.ndarray, candidates: list[np.ndarray],
-              config: ObjectsConfig) -> tuple[np.ndarray | None, float]:
-    """Best ICP-refined transform src -> dst from ``candidates``: (matrix, fitness), where
-    fitness = mean of the shares of src carried within icp_distance of dst and vice versa."""
+              config: ObjectsConfig, src_scene: np.ndarray | None = None,
+              dst_scene: np.ndarray | None = None) -> tuple[np.ndarray | None, float]:
+    """Best ICP-refined transform src -> dst from ``candidates``: (matrix, fitness).
+
+    Without scenes, fitness = mean of the shares of src carried within icp_distance of dst
+    and of dst carried back within icp_distance of src. With ``src_scene`` / ``dst_scene``
+    (all points of each scan around the object, changed or not), src is fitted onto
+    dst_scene and fitness = mean of the shares of src carried onto dst_scene and of dst
+    carried back onto src_scene: after a small motion the changed points are two slabs (the
+    place the object left, the place it took) and the true motion carries each onto the
+    object's unchanged body, which the changed points alone do not hold.
+    """
     if len(src) < 3 or len(dst) < 3 or not candidates:
         return None, 0.0
     # fits on at most ICP_POINTS points per side (seeded subsample): the object's shape, faster
     rng = np.random.default_rng(0)
     src = src[rng.permutation(len(src))[:ICP_POINTS]]
     dst = dst[rng.permutation(len(dst))[:ICP_POINTS]]
-    tree_d, d = cKDTree(dst), config.icp_distance
+    d = config.icp_distance
+    scenes = src_scene is not None and dst_scene is not None
+    target = dst_scene if scenes else dst
+    tree_d = cKDTree(target)
+    tree_back = cKDTree(src_scene) if scenes else None
     # rank the candidates cheaply, refine the best few
     shares = [_share_within(transform_points(m, src), tree_d, 3 * d) for m in candidates]
     order = np.argsort(shares)[::-1]
@@ -177,9 +200,11 @@ def fit_rigid(src: np.ndarray, dst: np.ndarray, candidates: list[np.ndarray],
     fits = []
 
     def refine(init):
-        m = _icp(src, dst, init, d, config.icp_iterations)
+        m = _icp(src, target, init, d, config.icp_iterations)
         moved = transform_points(m, src)
-        fits.append((0.5 * (_share_within(moved, tree_d, d) + _share_within(dst, cKDTree(moved), d)), m))
+        back = (_share_within(transform_points(np.linalg.inv(m), dst), tree_back, d) if scenes
+                else _share_within(dst, cKDTree(moved), d))
+        fits.append((0.5 * (_share_within(moved, tree_d, d) + back), m))
 
     for init in rough:
         refine(init)
@@ -187,9 +212,15 @@ def fit_rigid(src: np.ndarray, dst: np.ndarray, candidates: list[np.ndarray],
     for turn in yaw_candidates(src, src, 4)[1:]:   # the best fit after a quarter / half turn of src
         refine(best @ turn)
     best_fit = max(f for f, _ in fits)
-    # a symmetric object fits several ways equally well: take the smallest rotation
-    near = [(rotation_angle(m), -f, i) for i, (f, m) in enumerate(fits) if f >= best_fit - 0.03]
-    f, m = fits[min(near)[2]]
+    # several fits are equally good for a symmetric object (a half turn) or a flat part (a
+    # slide along its plane): take the smallest motion (mean point displacement) that moves
+    # the object at all (min_motion), or the smallest one when none does
+    near = []
+    for i, (f, m) in enumerate(fits):
+        if f >= best_fit - 0.03:
+            disp = np.linalg.norm(transform_points(m, src) - src, axis=1)
+            near.append((disp.max() < config.min_motion, float(disp.mean()), -f, i))
+    f, m = fits[min(near)[3]]
     return m, f
 
 
@@ -306,7 +337,7 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
     cands = _pair_one_sided(cands, ref_points, res_points, ref_colors, res_colors, config)
 
     tree_ref, tree_res = cKDTree(ref_points), cKDTree(res_points)
-    objects = []
+    found = []   # [change, score, matrix, reference indices, rescan indices]
     queue = sorted(cands, key=lambda c: -(len(c[0]) + len(c[1])))
     while queue:
         ia, ib = queue.pop(0)
@@ -316,14 +347,20 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
         change, matrix, score = "changed", None, 0.0
         if len(ia) and len(ib):
             cands_t = list(transforms) + yaw_candidates(a, b)
-            m, fit = fit_rigid(a, b, cands_t, config)
+            if config.fit_on_scene:   # both scans around the object, changed or not
+                lo = np.minimum(a.min(axis=0), b.min(axis=0)) - 3 * d
+                hi = np.maximum(a.max(axis=0), b.max(axis=0)) + 3 * d
+                m, fit = fit_rigid(a, b, cands_t, config, _crop(ref_points, lo, hi), _crop(res_points, lo, hi))
+            else:
+                m, fit = fit_rigid(a, b, cands_t, config)
             motion = float(np.linalg.norm(transform_points(m, a) - a, axis=1).max()) if m is not None else 0.0
             if m is not None and fit >= config.moved_fitness and motion >= config.min_motion:
                 change, matrix, score = "moved", m, fit
                 # points the motion explains stay; points explained only without motion are
                 # static surroundings and leave; the rest belong to something else (a touching object)
-                keep_a = tree_b.query(transform_points(m, a), distance_upper_bound=2 * d)[0] < np.inf
-                keep_b = tree_a.query(transform_points(np.linalg.inv(m), b), distance_upper_bound=2 * d)[0] < np.inf
+                onto_b, onto_a = (tree_res, tree_ref) if config.fit_on_scene else (tree_b, tree_a)
+                keep_a = onto_b.query(transform_points(m, a), distance_upper_bound=2 * d)[0] < np.inf
+                keep_b = onto_a.query(transform_points(np.linalg.inv(m), b), distance_upper_bound=2 * d)[0] < np.inf
                 static_a = ~keep_a & (tree_res.query(a, distance_upper_bound=d)[0] < np.inf)
                 static_b = ~keep_b & (tree_ref.query(b, distance_upper_bound=d)[0] < np.inf)
                 for rest, side in ((ia[~keep_a & ~static_a], 0), (ib[~keep_b & ~static_b], 1)):
@@ -356,11 +393,120 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
             elif len(ib) and not len(ia):
                 change = "added"
             score = float(np.mean(absent))
-        side_a = ObjectSide(a, ref_colors[ia] if ref_colors is not None else None, ia) if len(ia) else None
-        side_b = ObjectSide(b, res_colors[ib] if res_colors is not None else None, ib) if len(ib) else None
-        objects.append(ChangedObject(len(objects), change, round(float(np.clip(score, 0, 1)), 4),
-                                     matrix, side_a, side_b))
+        found.append([change, round(float(np.clip(score, 0, 1)), 4), matrix, ia, ib])
+    if config.grow_moved:
+        found = _merge_and_grow(found, ref_points, res_points, tree_ref, tree_res, config)
+    objects = []
+    for change, score, matrix, ia, ib in found:
+        side_a = ObjectSide(ref_points[ia], ref_colors[ia] if ref_colors is not None else None, ia) if len(ia) else None
+        side_b = ObjectSide(res_points[ib], res_colors[ib] if res_colors is not None else None, ib) if len(ib) else None
+        objects.append(ChangedObject(len(objects), change, score, matrix, side_a, side_b))
     return objects
+
+
+def _merge_and_grow(found: list, ref_points: np.ndarray, res_points: np.ndarray, tree_ref: cKDTree,
+                    tree_res: cKDTree, config: ObjectsConfig) -> list:
+    """Moved objects made whole: parts with one motion merged, then grown (:func:`_grow_moved`).
+
+    After a small move an object's changed points are separate parts (the slab it left and
+    the face it now covers at the back, the same at the front). Two moved objects whose
+    motions agree (within 2 ``icp_distance`` on their points) and whose reference sides lie
+    within ``merge_distance`` of each other are one object (the first one's motion); each
+    moved object then grows over its extent. A point two objects claim stays with the first.
+    found : [change, score, matrix, reference indices, rescan indices] per object, largest first.
+    """
+    d = config.icp_distance
+    merged: list = []
+    for obj in found:
+        twin = None
+        if obj[0] == "moved":
+            twin = next((o for o in merged if o[0] == "moved" and _same_motion(o, obj, ref_points, res_points, config)),
+                        None)
+        if twin is not None:
+            twin[3], twin[4] = np.union1d(twin[3], obj[3]), np.union1d(twin[4], obj[4])
+        else:
+            merged.append(list(obj))
+    # growth takes no point another object holds before growing (a touching neighbour)
+    owner_a, owner_b = np.full(len(ref_points), -1), np.full(len(res_points), -1)
+    for k, obj in enumerate(merged):
+        owner_a[obj[3][owner_a[obj[3]] < 0]] = k
+        owner_b[obj[4][owner_b[obj[4]] < 0]] = k
+    for k, obj in enumerate(merged):
+        if obj[0] == "moved":
+            ia, ib = _grow_moved(obj[3], obj[4], obj[2], ref_points, res_points, tree_ref, tree_res, config)
+            ia, ib = ia[(owner_a[ia] < 0) | (owner_a[ia] == k)], ib[(owner_b[ib] < 0) | (owner_b[ib] == k)]
+            if len(ia) >= 3 and len(ib) >= 3:   # the whole object pins its motion down better
+                sub_a = ref_points[ia][:: max(1, len(ia) // ICP_POINTS)]
+                sub_b = res_points[ib][:: max(1, len(ib) // ICP_POINTS)]
+                obj[2] = _icp(sub_a, sub_b, obj[2], d, config.icp_iterations, coarse=False)
+            obj[3], obj[4] = ia, ib
+        owner_a[obj[3][owner_a[obj[3]] < 0]] = k
+        owner_b[obj[4][owner_b[obj[4]] < 0]] = k
+        obj[3], obj[4] = obj[3][owner_a[obj[3]] == k], obj[4][owner_b[obj[4]] == k]
+    return [o for o in merged if len(o[3]) + len(o[4]) >= config.min_points]
+
+
+def _same_motion(first: list, other: list, ref_points: np.ndarray, res_points: np.ndarray,
+                 config: ObjectsConfig) -> bool:
+    """Do two found moved objects [change, score, matrix, ia, ib] move their points alike (within
+    2 ``icp_distance``) and lie within ``merge_distance`` of each other (either side)?"""
+    sides = [(ref_points[first[3]], ref_points[other[3]]), (res_points[first[4]], res_points[other[4]])]
+    near = any(len(p) and len(q) and cKDTree(p).query(q[:: max(1, len(q) // 2000)])[0].min() <= config.merge_distance
+               for p, q in sides)
+    if not near:
+        return False
+    pts = np.concatenate([ref_points[first[3]], ref_points[other[3]]])
+    pts = pts[:: max(1, len(pts) // 2000)]
+    gap = np.linalg.norm(transform_points(first[2], pts) - transform_points(other[2], pts), axis=1)
+    return bool(gap.max() <= 2 * config.icp_distance)
+
+
+def _crop(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, limit: int = 4 * ICP_POINTS) -> np.ndarray:
+    """The points inside the box [lo, hi], at most ``limit`` of them (a seeded subsample)."""
+    inside = points[np.all((points >= lo) & (points <= hi), axis=1)]
+    if len(inside) > limit:
+        inside = inside[np.random.default_rng(0).permutation(len(inside))[:limit]]
+    return inside
+
+
+def _grow_moved(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, ref_points: np.ndarray, res_points: np.ndarray,
+                tree_ref: cKDTree, tree_res: cKDTree, config: ObjectsConfig) -> tuple[np.ndarray, np.ndarray]:
+    """A moved object's sides grown by the points of its extent that its motion explains.
+
+    After a small motion most of an object lies where it lay before: those points are
+    consistent with no motion too, so step 3 leaves them static and the object is found as
+    two slabs. Its extent in the reference frame is the bounding box of its reference side
+    and its rescan side moved back by ``m^-1``; every reference point inside it (1 cm margin)
+    that ``m`` carries within ``icp_distance`` of the rescan joins the reference side, and
+    likewise for the rescan side. ia, ib : indices into ref_points (N_S, 3) / res_points
+    (N_R, 3); m : 4x4 reference -> rescan. Returns the grown (ia, ib), sorted.
+    """
+    d, margin = config.icp_distance, 0.01
+    inv = np.linalg.inv(m)
+    out = []
+    for own, other, pts, opts, t, tree_own, tree_other in (
+            (ia, ib, ref_points, res_points, m, tree_ref, tree_res),
+            (ib, ia, res_points, ref_points, inv, tree_res, tree_ref)):
+        if not len(own) or not len(other):
+            out.append(own)
+            continue
+        both = np.concatenate([pts[own], transform_points(np.linalg.inv(t), opts[other])])
+        # the box is aligned with the footprint's principal axes and starts 2 cm above the
+        # object's lowest point (the floor it stands on is not part of it)
+        xy = both[:, :2] - both[:, :2].mean(axis=0)
+        _, _, axes = np.linalg.svd(xy[:: max(1, len(xy) // 5000)], full_matrices=False)
+        frame = np.eye(3)
+        frame[:2, :2] = axes
+        local = both @ frame.T
+        lo, hi = local.min(axis=0) - margin, local.max(axis=0) + margin
+        lo[2] += margin + 0.02
+        centre_l, half = (lo + hi) / 2, (hi - lo) / 2
+        centre = frame.T @ centre_l
+        near = np.asarray(tree_own.query_ball_point(centre, float(np.linalg.norm(half))), dtype=np.int64)
+        inside = near[np.all(np.abs(pts[near] @ frame.T - centre_l) <= half, axis=1)]
+        ok = tree_other.query(transform_points(t, pts[inside]), distance_upper_bound=d)[0] < np.inf
+        out.append(np.union1d(own, inside[ok]))
+    return out[0], out[1]
 
 
 def split_by_partners(points: np.ndarray, comp: np.ndarray, other: np.ndarray, other_comp: np.ndarray,

@@ -7,6 +7,7 @@ import numpy as np
 
 from pipeline.io import transform_points
 import pytest
+from scipy.spatial import cKDTree
 
 from pipeline.metrics import rotation_error_deg, self_symmetries, transform_error
 from pipeline.objects import extract_objects, rotation_angle, voxel_components
@@ -150,6 +151,39 @@ def test_three_boxes_apart_on_one_side_touching_on_the_other_are_three_moved_obj
         te, _ = _errors(o.transform, moves[k], src[k])
         assert te < 0.01
         assert abs(len(o.rescan.index) - len(dst[k])) < 0.05 * len(dst[k])
+
+
+@pytest.mark.parametrize("grow", [True, False])
+def test_small_move_is_the_whole_box_with_its_small_transform(grow):
+    """A box moved 6 cm: only two slabs differ (the place it left, the place it took). The
+    motion is fitted against both scans around it (not slab onto slab, which a half turn of
+    the symmetric box also explains) and the object grows to the whole box (not the floor)."""
+    from pipeline.config import ObjectsConfig
+    rng = np.random.default_rng(5)
+    floor = _floor(0.02)
+    t = np.eye(4)
+    t[:3, 3] = [0.06, 0.0, 0.0]
+    box_a = _box_points(BOX, CENTRE, 0.01, rng)
+    box_b = _apply(t, _box_points(BOX, CENTRE, 0.01, rng))
+    ref, res = np.concatenate([floor, box_a]), np.concatenate([floor, box_b])
+    # step 3's output after a small move: what the other scan does not explain without motion
+    ref_changed = cKDTree(res).query(ref)[0] > 0.02
+    res_changed = cKDTree(ref).query(res)[0] > 0.02
+    assert ref_changed.sum() < 0.4 * len(box_a)
+    cfg = ObjectsConfig(grow_moved=grow)
+    objs = extract_objects(ref, None, ref_changed, res, None, res_changed, [t], cfg)
+    moved = [o for o in objs if o.change == "moved"]
+    box_ref = np.arange(len(floor), len(ref))
+    if not grow:    # the front and the back part, each a slab
+        assert moved and all(np.isin(box_ref, o.reference.index).mean() < 0.4 for o in moved)
+        return
+    assert len(moved) == 1, [o.change for o in objs]
+    o = moved[0]
+    te, re = _errors(o.transform, t, box_a)
+    assert te < 0.01 and re < 1.0
+    assert np.isin(box_ref, o.reference.index).mean() > 0.8
+    assert np.isin(np.arange(len(floor), len(res)), o.rescan.index).mean() > 0.8
+    assert (o.reference.index >= len(floor)).all() and (o.rescan.index >= len(floor)).all()   # no floor
 
 
 def test_removed_and_added_boxes(moved_scene):
