@@ -6,7 +6,7 @@ OCM   := $(VENV)/bin/ocm
 SAMPLE ?= sample
 OUT   ?= out/demo
 
-.PHONY: install install-cutpursuit demo demo-cli test test-fast bench bench-speed bench-quick bench-full serve clean
+.PHONY: install install-cutpursuit demo demo-cli test test-fast bench bench-speed bench-quick bench-full bench-dgcnn serve clean
 
 install: $(VENV)/.installed
 
@@ -51,7 +51,7 @@ bench-speed: install
 	$(PY) bench/speed.py
 
 # the quality benchmark (issue 3): every method on the seeded synthetic suite (+ semi-real cases
-# when ../shared/data is present); full = 34 pairs, about a minute per pair and method set on 8 cores
+# when ../shared/data is present); full = 34 pairs, about 40 s a pair for all five methods here
 bench-quick: install
 	nice $(OCM) bench --suite quick --format markdown
 
@@ -60,8 +60,19 @@ bench-full: install
 	nice $(OCM) bench --suite full --format table --write bench/RESULTS.md --save-json var/bench/full.json \
 	  --out var/bench/results
 
+# the descriptor comparison (issue 4): `ours` with DGCNN descriptors on the same pairs, merged
+# with the FPFH run into bench/RESULTS.md (its "Descriptors" table); needs the weights
+DGCNN_WEIGHTS ?= $(or $(OCM_DGCNN_WEIGHTS),../shared/models/dgcnn_semseg_s3dis_area6.t7)
+bench-dgcnn: install
+	@mkdir -p var/bench
+	@test -f "$(DGCNN_WEIGHTS)" || { echo "bench-dgcnn: DGCNN weights not found at $(DGCNN_WEIGHTS) (set OCM_DGCNN_WEIGHTS)"; exit 2; }
+	OCM_DGCNN_WEIGHTS="$(DGCNN_WEIGHTS)" nice $(OCM) bench --suite full --descriptor dgcnn --methods ours \
+	  --format table --save-json var/bench/dgcnn.json --out var/bench/results-dgcnn
+	$(OCM) bench --suite full --merge var/bench/full.json var/bench/dgcnn.json --format table --write bench/RESULTS.md
+
 bench: bench-speed bench-full
 	$(PY) bench/dgcnn_speed.py
+	@if [ -f "$(DGCNN_WEIGHTS)" ]; then $(MAKE) bench-dgcnn; else echo "bench: DGCNN weights absent, descriptor comparison skipped"; fi
 
 demo-service: install $(SAMPLE)/poses.json
 	$(PY) scripts/demo_service.py $(SAMPLE)

@@ -263,8 +263,10 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
         # objects touching on one side and apart on the other: split such a component
         # by the partner (and transform) that explains each of its points
         inverses = [np.linalg.inv(t) for t in transforms]
-        comp_b = split_by_partners(b_all, comp_b, a_all, comp_a, list(transforms), config)
-        comp_a = split_by_partners(a_all, comp_a, b_all, comp_b, inverses, config)
+        col_a = ref_colors[ri] if ref_colors is not None else None
+        col_b = res_colors[si] if res_colors is not None else None
+        comp_b = split_by_partners(b_all, comp_b, a_all, comp_a, list(transforms), config, col_b, col_a)
+        comp_a = split_by_partners(a_all, comp_a, b_all, comp_b, inverses, config, col_a, col_b)
     na = int(comp_a.max()) + 1 if len(comp_a) else 0
     comp_b = comp_b + na
     n_comp = na + (int(comp_b.max()) + 1 - na if len(comp_b) else 0)
@@ -510,13 +512,16 @@ def _grow_moved(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, ref_points: np.nd
 
 
 def split_by_partners(points: np.ndarray, comp: np.ndarray, other: np.ndarray, other_comp: np.ndarray,
-                      to_this_side: list[np.ndarray], config: ObjectsConfig) -> np.ndarray:
+                      to_this_side: list[np.ndarray], config: ObjectsConfig, colors: np.ndarray | None = None,
+                      other_colors: np.ndarray | None = None) -> np.ndarray:
     """Split components of one side that several components of the other side land on.
 
     Several objects that moved apart in one scan may touch in the other and form one
     component there. For every component ``o`` of the other side and every transform ``T``
     (4x4, other side -> this side), ``T`` carries ``o`` onto a component ``c`` of this side
-    when at least half of ``o``'s points land within ``icp_distance`` of ``c``. A component
+    when at least half of ``o``'s points land within ``icp_distance`` of ``c`` (and, when
+    both sides have colours (N, 3) / (M, 3), the points landed on have ``o``'s mean colour:
+    a wrong transform carrying another object there does not count). A component
     that two or more other-side components land on (by the same or different transforms) is
     split: each of its points goes to the landed partner nearest to it, when within
     ``icp_distance``; the points no partner explains go with their nearest explained point.
@@ -533,16 +538,18 @@ def split_by_partners(points: np.ndarray, comp: np.ndarray, other: np.ndarray, o
     n_comp = int(comp.max()) + 1
     landings: dict[int, dict[int, list[np.ndarray]]] = {}   # this-side component -> partner -> landed points
     for o in np.unique(other_comp):
-        src = other[other_comp == o]
-        if len(src) < config.min_points:
+        idx_o = np.flatnonzero(other_comp == o)
+        if len(idx_o) < config.min_points:
             continue
         for t in to_this_side:
-            moved = transform_points(t, src)
+            moved = transform_points(t, other[idx_o])
             dist, j = tree.query(moved, distance_upper_bound=d)
             ok = np.isfinite(dist)
-            hits = np.bincount(comp[j[ok]], minlength=n_comp) / len(src)
+            hits = np.bincount(comp[j[ok]], minlength=n_comp) / len(idx_o)
             for c in np.flatnonzero(hits >= 0.5):
-                landings.setdefault(int(c), {}).setdefault(int(o), []).append(moved)
+                landed = j[ok][comp[j[ok]] == c]
+                if colours_agree(other_colors, idx_o, colors, landed):
+                    landings.setdefault(int(c), {}).setdefault(int(o), []).append(moved)
     out = comp.copy()
     next_label = n_comp
     for c, partners in landings.items():
