@@ -286,7 +286,8 @@ def results_markdown(report: dict) -> str:
              f"- machine: {machine()}", f"- commit: {commit()}",
              f"- pairs: {len(report['cases'])} synthetic ({BENCH_VIEWS} poses each); methods: "
              f"{', '.join(report['methods'])}",
-             "- command: `ocm bench --suite " + report["suite"] + " --format markdown`", "",
+             "- command: `ocm bench --suite " + report["suite"] + " --format markdown`",
+             *[f"- {line}" for line in report.get("notes", [])], "",
              "Metric names (docs in `pipeline/metrics.py`): mIoU = mean best IoU per ground-truth object side "
              "(0.1 m voxels); disc = share of sides with IoU > 0.2; disc_cc = the paper's protocol (components "
              "of all ground-truth voxels vs components of all predicted voxels; what the authors' code prints "

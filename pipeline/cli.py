@@ -192,6 +192,7 @@ def _cmd_bench(args) -> int:
             get_descriptor(cfg.descriptor)
         report = run_suite(args.suite, args.methods, cache=args.cache, out_root=args.out, log=log,
                            semi_real=not args.no_semi_real, shard=(k, n), config=cfg)
+    report["notes"] = list(args.note or [])
     rows = list(report["rows"])
     semi = report.get("semi_real") or {}
     from .bench import summary_rows
@@ -290,6 +291,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--merge", nargs="+", help="merge --save-json reports of shards instead of running")
     b.add_argument("--from-results", help="instead of running: score the result folders a run kept (--out) "
                    "for the pairs it finished")
+    b.add_argument("--note", action="append", help="a line for the header of the markdown report (repeatable): "
+                   "how the figures were made, e.g. which runs were merged")
     b.add_argument("--quiet", action="store_true", help="no per-pair progress on stderr")
     b.set_defaults(func=_cmd_bench)
     r = sub.add_parser("eval-3rscan", help="run and score the methods on 3RScan rescans")

@@ -78,5 +78,6 @@ def test_descriptor_comparison_merges_runs_by_pair():
     assert rows["ours+dgcnn"]["transform_recall_10cm_10deg"] == 1.0
     assert abs(rows["ours+dgcnn"]["descriptor_s_per_100k"] - 40.0) < 1e-9     # 20 s on 50k points
     assert abs(summary_rows(fp["cases"], ["ours"], "q")[0]["descriptor_s_per_100k"] - 2.0) < 1e-9
-    md = results_markdown(merged)
+    md = results_markdown({**merged, "notes": ["two shards merged"]})
     assert "## Descriptors: FPFH (default) against DGCNN" in md and "| ours+dgcnn | 1 synthetic |" in md
+    assert "- two shards merged\n" in md
