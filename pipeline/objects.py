@@ -412,8 +412,8 @@ def _merge_and_grow(found: list, ref_points: np.ndarray, res_points: np.ndarray,
 
     After a small move an object's changed points are separate parts (the slab it left and
     the face it now covers at the back, the same at the front). Two moved objects whose
-    motions agree (within 2 ``icp_distance`` on their points) and whose reference sides lie
-    within ``merge_distance`` of each other are one object (the first one's motion); each
+    motions agree (within 2 ``icp_distance`` on their points) and whose points lie within
+    ``merge_distance`` of each other on either side are one object (the first one's motion); each
     moved object then grows over its extent. A point two objects claim stays with the first.
     found : [change, score, matrix, reference indices, rescan indices] per object, largest first.
     """
