@@ -486,13 +486,13 @@ def _grow_moved(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, ref_points: np.nd
     d, margin = config.icp_distance, 0.01
     inv = np.linalg.inv(m)
     out = []
-    for own, other, pts, opts, t, tree_own, tree_other in (
-            (ia, ib, ref_points, res_points, m, tree_ref, tree_res),
-            (ib, ia, res_points, ref_points, inv, tree_res, tree_ref)):
+    for own, other, pts, opts, t, back, tree_own, tree_other in (
+            (ia, ib, ref_points, res_points, m, inv, tree_ref, tree_res),
+            (ib, ia, res_points, ref_points, inv, m, tree_res, tree_ref)):
         if not len(own) or not len(other):
             out.append(own)
             continue
-        both = np.concatenate([pts[own], transform_points(np.linalg.inv(t), opts[other])])
+        both = np.concatenate([pts[own], transform_points(back, opts[other])])
         # the box is aligned with the footprint's principal axes and starts 2 cm above the
         # object's lowest point (the floor it stands on is not part of it)
         xy = both[:, :2] - both[:, :2].mean(axis=0)

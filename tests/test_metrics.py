@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pipeline.cli import main
-from pipeline.io import write_points_ply
+from pipeline.threerscan import write_ground_truth
 from pipeline.metrics import (EvalObject, aggregate, discovery_cc, evaluate, evaluate_pair, transform_error,
                               voxel_set)
 
@@ -152,28 +152,11 @@ def test_aggregate_pools_sides_and_averages_pairs():
     assert s["fp_objects"] == pytest.approx(1 / 3)
 
 
-def _write(folder, objs):
-    folder.mkdir(parents=True)
-    out = []
-    for i, o in enumerate(objs):
-        entry = {"id": i, "change": o.change, "score": 1.0,
-                 "transform": None if o.transform is None else o.transform.tolist()}
-        for side in ("reference", "rescan"):
-            pts = o.side(side)
-            if pts is None:
-                entry[side] = None
-            else:
-                write_points_ply(folder / "objects" / f"{i}_{side}.ply", pts)
-                entry[side] = {"points": f"objects/{i}_{side}.ply", "num_points": len(pts)}
-        out.append(entry)
-    (folder / "result.json").write_text(json.dumps({"schema_version": 1, "objects": out}))
-
-
 def test_folders_and_cli(tmp_path, capsys):
     a = cube((0, 0, 0))
     truth = [EvalObject("moved", shift(1.0), a, a + [1.0, 0, 0])]
-    _write(tmp_path / "gt", truth)
-    _write(tmp_path / "res", truth)
+    write_ground_truth(truth, tmp_path / "gt")     # the writer eval-3rscan uses
+    write_ground_truth(truth, tmp_path / "res")
     assert evaluate(tmp_path / "res", tmp_path / "gt")["mean_iou"] == pytest.approx(1.0, abs=1e-6)
     assert main(["eval", str(tmp_path / "res"), str(tmp_path / "gt"), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
