@@ -243,3 +243,22 @@ def test_shared_room_frame():
     assert not np.allclose(n_own, n_part)                      # its own box differs
     f = framed.describe(part, None, None)
     assert f.shape == (len(part), 192) and np.isfinite(f).all()
+
+
+def test_where_runs_only_the_needed_blocks_and_keeps_their_rows():
+    rng = np.random.default_rng(6)
+    pts = _synthetic_room(rng)
+    colors = rng.random(pts.shape)
+    desc = DGCNNDescriptor(network=_random_network(7), device="cpu", threads=2, stride=0.5)
+    full = desc.describe(pts, colors, None)
+    where = np.linalg.norm(pts[:, :2] - pts[:, :2].min(axis=0) - [0.3, 0.3], axis=1) < 0.3   # a corner
+    assert 20 < where.sum() < len(pts) // 4
+    part = desc.describe(pts, colors, None, where=where)
+    # the needed rows are the ones a full run gives (each is a mean over the blocks holding it)
+    np.testing.assert_allclose(part[where], full[where], atol=1e-5)
+    assert not part[~where].any()                               # the rest are zero
+    assert desc.points_run(pts, where) < desc.points_run(pts) / 3   # and far fewer points ran
+    assert desc.points_run(pts) >= len(pts) - 5                  # every point but the strays, at least once
+    with pytest.raises(ValueError):
+        desc.describe(pts, colors, None, where=where[:-1])
+    assert not desc.describe(pts, colors, None, where=np.zeros(len(pts), bool)).any()

@@ -57,6 +57,10 @@ from ..errors import InputError
 S3DIS_CLASSES = ("ceiling", "floor", "wall", "beam", "column", "window", "door", "table",
                  "chair", "sofa", "bookcase", "board", "clutter")
 
+#: Classes of the building itself: points the network gives one of these never move, so the
+#: pipeline leaves them out of the matching (``descriptor.dgcnn_skip_structure``).
+STRUCTURE_CLASSES = ("ceiling", "floor", "wall", "beam", "column")
+
 #: Encoder layers :class:`DGCNNDescriptor` can return, with their widths.
 LAYERS = {"stages": 192, "conv7": 512, "conv8": 256}
 
@@ -350,6 +354,14 @@ class DGCNNDescriptor:
         :meth:`with_frame` with both scans before describing them.
     network : DGCNNSemSeg or None
         A network to use instead of loading ``weights`` (tests: random weights).
+    yaw_views : int
+        How many turned copies of the rescan the pipeline describes (``describe`` itself always
+        describes the points as given). The network is not rotation invariant: the S3DIS rooms
+        it learnt from are axis-aligned, and an object turned by 40 degrees or more no longer
+        matches itself. See :func:`pipeline.pipeline.yaw_turns`.
+    skip_structure : bool
+        Tells the pipeline to leave points the network labels as building structure
+        (:data:`STRUCTURE_CLASSES`) out of the matching (it calls :meth:`describe_and_label`).
     """
 
     weights: str | None = None
@@ -366,7 +378,11 @@ class DGCNNDescriptor:
     room_min: tuple[float, float, float] | None = None
     room_max: tuple[float, float, float] | None = None
     network: DGCNNSemSeg | None = field(default=None, repr=False, compare=False)
+    yaw_views: int = 1
+    skip_structure: bool = False
     name: str = "dgcnn"
+    #: ``describe`` takes ``where=`` and runs only the blocks it needs (see :meth:`describe`)
+    regional = True
 
     def __post_init__(self) -> None:
         if self.layer not in LAYERS:
@@ -384,7 +400,8 @@ class DGCNNDescriptor:
             raise InputError(f"DGCNN weights not found: set {WEIGHTS_ENV} or descriptor.dgcnn_weights",
                              code="missing_weights")
         kwargs = {}
-        for attr, key in (("dgcnn_layer", "layer"), ("dgcnn_device", "device"), ("dgcnn_threads", "threads")):
+        for attr, key in (("dgcnn_layer", "layer"), ("dgcnn_device", "device"), ("dgcnn_threads", "threads"),
+                          ("dgcnn_yaw_views", "yaw_views"), ("dgcnn_skip_structure", "skip_structure")):
             val = getattr(config, attr, None)
             if val is not None:
                 kwargs[key] = val
@@ -411,15 +428,44 @@ class DGCNNDescriptor:
 
     # -- public ---------------------------------------------------------------------------
     def describe(self, points: np.ndarray, colors: np.ndarray | None = None,
-                 normals: np.ndarray | None = None) -> np.ndarray:
+                 normals: np.ndarray | None = None, where: np.ndarray | None = None) -> np.ndarray:
         """(N, 3) points (m, z up), colours in [0, 1] or None -> (N, D) float32, rows L2-normalised.
 
-        Normals are not used (the network takes xyz and colour only).
+        Normals are not used (the network takes xyz and colour only). ``where`` ((N,) bool,
+        optional): only these rows are needed; only the blocks that hold one of them are run
+        (a row's value is the mean over the blocks that hold it, so the needed rows are the
+        same as without ``where``), and the other rows are zero.
         """
-        feat = self._run(points, colors, (self.layer,))[self.layer]
+        feat = self._run(points, colors, (self.layer,), where)[self.layer]
         norm = np.linalg.norm(feat, axis=1, keepdims=True)
         np.divide(feat, norm, out=feat, where=norm > 0)
         return feat
+
+    def points_run(self, points: np.ndarray, where: np.ndarray | None = None) -> int:
+        """How many points :meth:`describe` (with ``where``) passes through the network (a point
+        counts once per block that holds it): the measure of its work, for seconds per point."""
+        xyz, _, _ = self._inputs(points, None)
+        if len(xyz) == 0:
+            return 0
+        return int(sum(len(it) for it in self._work_items(xyz, None if where is None else np.asarray(where, bool))))
+
+    def describe_and_label(self, points: np.ndarray, colors: np.ndarray | None = None,
+                           normals: np.ndarray | None = None, where: np.ndarray | None = None
+                           ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`describe` and :meth:`predict_labels` in one pass: ((N, D) float32, (N,) int64).
+
+        With ``where``, the labels of the other rows are meaningless (0).
+        """
+        out = self._run(points, colors, (self.layer, "logits"), where)
+        feat = out[self.layer]
+        norm = np.linalg.norm(feat, axis=1, keepdims=True)
+        np.divide(feat, norm, out=feat, where=norm > 0)
+        return feat, out["logits"].argmax(axis=1).astype(np.int64)
+
+    @staticmethod
+    def structure_labels() -> np.ndarray:
+        """Indices of :data:`STRUCTURE_CLASSES` among the network's outputs."""
+        return np.array([S3DIS_CLASSES.index(c) for c in STRUCTURE_CLASSES])
 
     def predict_labels(self, points: np.ndarray, colors: np.ndarray | None = None) -> np.ndarray:
         """(N,) S3DIS class per point (argmax of the logits averaged over blocks), see :data:`S3DIS_CLASSES`."""
@@ -458,28 +504,33 @@ class DGCNNDescriptor:
             rgb = np.clip(np.nan_to_num(rgb, nan=0.5), 0.0, 1.0)
         return xyz, xyz / room_max, rgb
 
-    def _work_items(self, xyz: np.ndarray) -> list[np.ndarray]:
-        rng = np.random.default_rng(self.seed)
-        items = []
+    def _work_items(self, xyz: np.ndarray, where: np.ndarray | None = None) -> list[np.ndarray]:
+        """Index arrays the network runs on: the grid's blocks, large ones split into disjoint
+        random subsets (seeded per block, so a block's subsets do not depend on which other
+        blocks are run); with ``where``, only blocks that hold a needed point."""
         # the grid starts at the frame's origin (so two scans in one frame share blocks),
         # moved down by whole strides where points lie below it
         shift = np.floor(np.minimum(xyz.min(axis=0), 0.0) / self.stride) * self.stride
         blocks = make_blocks(xyz - shift, self.block_size, self.stride)
-        kept = [b for b in blocks if b.size >= max(self.min_block_points, self.k)]
+        kept = [(i, b) for i, b in enumerate(blocks) if b.size >= max(self.min_block_points, self.k)]
         if not kept:                                      # a tiny scan: one block of everything
-            kept = [np.arange(len(xyz))]
-        for b in kept:
+            kept = [(0, np.arange(len(xyz)))]
+        elif where is not None:   # (needed points only in sparse, skipped blocks: run them all)
+            kept = [(i, b) for i, b in kept if where[b].any()] or kept
+        items = []
+        for i, b in kept:
             parts = int(math.ceil(b.size / self.num_points))
             if parts == 1:
                 items.append(b)
             else:
-                perm = b[rng.permutation(b.size)]
+                perm = b[np.random.default_rng((self.seed, i)).permutation(b.size)]
                 items.extend(np.sort(p) for p in np.array_split(perm, parts))
         return items
 
-    def _run(self, points: np.ndarray, colors: np.ndarray | None,
-             layers: tuple[str, ...]) -> dict[str, np.ndarray]:
-        """The named layers ("stages", "conv7", "conv8", "logits") averaged over blocks, per point."""
+    def _run(self, points: np.ndarray, colors: np.ndarray | None, layers: tuple[str, ...],
+             where: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """The named layers ("stages", "conv7", "conv8", "logits") averaged over blocks, per point
+        (with ``where``: the rows it marks; the others are zero)."""
         widths = {name: (13 if name == "logits" else LAYERS[name]) for name in layers}
         xyz, nxyz, rgb = self._inputs(points, colors)
         n_all = len(xyz)
@@ -487,7 +538,13 @@ class DGCNNDescriptor:
             return {name: np.zeros((0, w), dtype=np.float32) for name, w in widths.items()}
         device = self._device()
         net = self._net(device)
-        items = self._work_items(xyz)
+        if where is not None:
+            where = np.asarray(where, dtype=bool).reshape(-1)
+            if where.shape != (n_all,):
+                raise ValueError(f"where must be ({n_all},) bool, got {where.shape}")
+            if not where.any():
+                return {name: np.zeros((n_all, w), dtype=np.float32) for name, w in widths.items()}
+        items = self._work_items(xyz, where)
         # one sort by size keeps padding small; batches hold at most batch_points padded points
         items.sort(key=len)
         k_all = min(self.k, min(len(it) for it in items))
@@ -520,16 +577,19 @@ class DGCNNDescriptor:
 
         counts = cnt.numpy()
         done = counts > 0
+        fill = ~done if where is None else where & ~done  # needed points only in skipped blocks
         nearest = None
-        if not done.all():                                # points only in skipped blocks
-            _, nearest = cKDTree(xyz[done]).query(xyz[~done])
+        if fill.any():
+            _, nearest = cKDTree(xyz[done]).query(xyz[fill])
             nearest = np.flatnonzero(done)[nearest]
         result = {}
         for name in layers:
             res = acc[name].numpy()
             res[done] /= counts[done, None]
             if nearest is not None:
-                res[~done] = res[nearest]
+                res[fill] = res[nearest]
+            if where is not None:
+                res[~where] = 0.0
             result[name] = res
         return result
 
