@@ -13,6 +13,10 @@
    ``max_rounds`` rounds: it always ends.
 4. The ``top_k`` transforms with most inliers are kept.
 
+A descriptor that is not rotation invariant (the DGCNN) describes the rescan several times,
+turned about the vertical; each turn is matched and static-filtered on its own and the
+union of the matches enters the RANSAC (``views_b`` of :func:`dominant_transforms`).
+
 Transforms map reference coordinates to rescan coordinates (both in the reference frame
 after the optional alignment): ``T @ [p, 1]`` is where a reference point p went.
 """
@@ -196,20 +200,61 @@ def _keypoints(n: int, most: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def dominant_transforms(points_a: np.ndarray, desc_a: np.ndarray, points_b: np.ndarray,
-                        desc_b: np.ndarray, config: RegistrationConfig | None = None
-                        ) -> tuple[list[RigidTransform], dict]:
-    """Step 2 end to end: match, filter, iterative RANSAC. Returns transforms and counts."""
+                        desc_b: np.ndarray, config: RegistrationConfig | None = None,
+                        views_b: np.ndarray | None = None) -> tuple[list[RigidTransform], dict]:
+    """Step 2 end to end: match, filter, iterative RANSAC. Returns transforms and counts.
+
+    points_a (Na, 3), desc_a (Na, D); points_b (Nb, 3), desc_b (Nb, D). With ``views_b``
+    (V, 4, 4), desc_b is (V, Nb, D): row v holds the descriptors of points_b moved by
+    views_b[v] (e.g. turned copies for a descriptor that is not rotation invariant). Each
+    view is matched on its own, its static filter compares points_a with the moved points_b
+    (a match whose ends coincide in that view is background seen through the view's own
+    motion), and the union of the surviving pairs enters the RANSAC on the unmoved points.
+    """
     config = config or RegistrationConfig()
     rng = np.random.default_rng(config.seed)
+    if views_b is None:
+        desc_b, views_b = desc_b[None], np.eye(4)[None]
+    if len(views_b) != len(desc_b):
+        raise ValueError(f"views_b has {len(views_b)} views, desc_b {len(desc_b)}")
     ia = _keypoints(len(desc_a), config.max_keypoints, rng)
-    ib = _keypoints(len(desc_b), config.max_keypoints, rng)
-    pairs = match_descriptors(desc_a[ia], desc_b[ib], config.mutual)
-    pairs = np.stack([ia[pairs[:, 0]], ib[pairs[:, 1]]], axis=1) if len(pairs) else pairs
-    n_matches = len(pairs)
-    pairs = static_filter(points_a, points_b, pairs, config.static_distance)
-    transforms = iterative_ransac(points_a[pairs[:, 0]], points_b[pairs[:, 1]], config) if len(pairs) else []
+    ib = _keypoints(len(points_b), config.max_keypoints, rng)
+    kept, n_matches = [], 0
+    for view, d_b in zip(views_b, desc_b):
+        pairs = match_descriptors(desc_a[ia], d_b[ib], config.mutual)
+        pairs = np.stack([ia[pairs[:, 0]], ib[pairs[:, 1]]], axis=1) if len(pairs) else pairs
+        n_matches += len(pairs)
+        kept.append(static_filter(points_a, transform_points(view, points_b), pairs, config.static_distance))
+    pairs = np.unique(np.concatenate(kept), axis=0) if len(kept) > 1 else kept[0]
+    every = config.model_copy(update={"top_k": config.max_rounds}) if config.refine else config
+    transforms = iterative_ransac(points_a[pairs[:, 0]], points_b[pairs[:, 1]], every) if len(pairs) else []
     transforms = [replace(t, inlier_index=pairs[t.inlier_index]) for t in transforms]
+    if config.refine and transforms:
+        transforms = refine_transforms(points_a, points_b, transforms, points_a, points_b,
+                                       radius=config.refine_radius, distance=config.refine_distance)
+        transforms = merge_duplicates(transforms, points_a, config.inlier_distance)[:config.top_k]
     return transforms, {"matches": n_matches, "non_static_matches": int(len(pairs))}
+
+
+def merge_duplicates(transforms: list[RigidTransform], points_a: np.ndarray, tolerance: float) -> list[RigidTransform]:
+    """Transforms that move each other's support alike merged into one, most inliers first.
+
+    A transform is a copy of an earlier (larger) one when, on its own support points
+    (``points_a[inlier_index[:, 0]]``), the two move them less than ``tolerance`` (m) apart
+    on average; its inliers are then added to the earlier one's.
+    """
+    kept: list[RigidTransform] = []
+    for t in sorted(transforms, key=lambda r: -r.inliers):
+        sup = points_a[t.inlier_index[:, 0]] if t.inlier_index is not None and len(t.inlier_index) else None
+        for k, other in enumerate(kept):
+            if sup is not None and np.linalg.norm(
+                    transform_points(t.matrix, sup) - transform_points(other.matrix, sup), axis=1).mean() < tolerance:
+                idx = other.inlier_index if t.inlier_index is None else np.concatenate([other.inlier_index, t.inlier_index])
+                kept[k] = replace(other, inliers=other.inliers + t.inliers, inlier_index=idx)
+                break
+        else:
+            kept.append(t)
+    return sorted(kept, key=lambda r: -r.inliers)
 
 
 def refine_transforms(points_a: np.ndarray, points_b: np.ndarray, transforms: list[RigidTransform],

@@ -197,3 +197,58 @@ def test_dominant_transforms_end_to_end():
     assert len(transforms) >= 1
     rot, trans = _errors(transforms[0].matrix, t)
     assert rot < 1.0 and trans < 0.01 and transforms[0].inliers == 150
+
+
+def test_turned_views_match_a_turned_object():
+    # a descriptor that is not rotation invariant (each point's offset from its object's
+    # centre): an object turned by 90 degrees only matches through a view turned back
+    rng = np.random.default_rng(9)
+    obj = rng.uniform(0, [0.8, 0.4, 0.3], size=(200, 3))
+    centre = obj.mean(axis=0)
+    t = np.eye(4)
+    t[:3, :3] = Rotation.from_euler("z", 90, degrees=True).as_matrix()
+    t[:3, 3] = [2.0, 1.0, 0.0]
+    pa, pb = obj, _apply(t, obj)
+
+    def describe(p):
+        return p - p.mean(axis=0)
+
+    cfg = RegistrationConfig(inlier_distance=0.03)
+    plain, _ = dominant_transforms(pa, describe(pa), pb, describe(pb), cfg)
+    assert not any(_errors(r.matrix, t)[0] < 2.0 and _errors(r.matrix, t)[1] < 0.02 for r in plain)
+
+    from pipeline.pipeline import yaw_turns
+    views = yaw_turns(4, pb.mean(axis=0))
+    descs = np.stack([describe(_apply(v, pb)) for v in views])
+    found, counts = dominant_transforms(pa, describe(pa), pb, descs, cfg, views_b=views)
+    rot, trans = _errors(found[0].matrix, t)
+    assert rot < 1.0 and trans < 0.01 and found[0].inliers >= 200
+    assert counts["matches"] >= 4 * 100                  # every view is matched
+    with pytest.raises(ValueError):
+        dominant_transforms(pa, describe(pa), pb, descs[:2], cfg, views_b=views)
+
+
+def test_view_static_filter_drops_background_seen_through_the_view():
+    # a static room described by absolute position: through a view turned by 180 degrees
+    # the room's points match the ones that land on them, which the view's own static
+    # filter drops, so no transform comes out of the room alone
+    rng = np.random.default_rng(10)
+    from pipeline.pipeline import yaw_turns
+    half = rng.uniform(0, 4, size=(200, 3))
+    views = yaw_turns(2, np.array([2.0, 2.0, 0.0]))
+    room = np.concatenate([half, _apply(views[1], half)])   # symmetric under the half turn
+    descs = np.stack([_apply(v, room) for v in views])
+    found, counts = dominant_transforms(room, room.copy(), room, descs, RegistrationConfig(), views_b=views)
+    assert counts["non_static_matches"] == 0 and found == []
+
+
+def test_yaw_turns():
+    from pipeline.pipeline import yaw_turns
+    c = np.array([1.0, 2.0, 0.5])
+    turns = yaw_turns(8, c)
+    assert turns.shape == (8, 4, 4)
+    np.testing.assert_allclose(turns[0], np.eye(4))
+    np.testing.assert_allclose(_apply(turns[3], c[None])[0], c)            # the centre stays put
+    rot, _ = _errors(turns[2], np.eye(4))
+    assert abs(rot - 90.0) < 1e-6
+    np.testing.assert_allclose(turns[:, 2, :3], [[0, 0, 1]] * 8, atol=1e-12)   # about the vertical
