@@ -103,6 +103,14 @@ class DescriptorConfig(_Strict):
         "auto", description="Device for the DGCNN; 'auto' = CUDA when available.")
     dgcnn_threads: int | None = Field(
         None, ge=1, description="torch CPU threads for the DGCNN; None = all CPUs this process may use.")
+    dgcnn_yaw_views: int = Field(
+        8, ge=1, le=36, description="The DGCNN is not rotation invariant: the rescan is also described "
+        "turned about the vertical by 360/n degree steps (n views, 1 = as is), and the matches of every "
+        "view enter the RANSAC.")
+    dgcnn_skip_structure: bool = Field(
+        True, description="Leave the points the DGCNN labels ceiling, floor, wall, beam or column (they never "
+        "move) out of the matching: its position-dependent features match floor to floor and wall to wall "
+        "at a block's stride, which makes strong false motions.")
 
 
 class RegistrationConfig(_Strict):
@@ -124,6 +132,14 @@ class RegistrationConfig(_Strict):
     max_rounds: int = Field(15, ge=1, description="At most this many RANSAC rounds (ours: bounds the time; "
                             "rounds after the top-k rarely matter).")
     top_k: int = Field(5, ge=1, description="Keep the k transforms with most inliers (paper: 5).")
+    refine: bool = Field(True, description="Refine every RANSAC model by ICP on the points around its "
+                         "support, merge the ones that then move their support alike, and keep the top k "
+                         "(rough copies of one motion, e.g. from a descriptor's turned views, then take one "
+                         "slot instead of several).")
+    refine_radius: float = Field(0.15, gt=0, description="With refine: points within this (m) of a model's "
+                                 "matched points enter its ICP.")
+    refine_distance: float = Field(0.05, gt=0, description="With refine: ICP correspondence distance (m), "
+                                   "first twice this, then this.")
     seed: int = Field(0, description="Random seed (results are deterministic for a seed).")
 
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 import time
 from dataclasses import replace
 from pathlib import Path
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 import open3d as o3d
@@ -78,6 +78,26 @@ def transform_scan(scan: Scan, m: np.ndarray) -> Scan:
     return replace(scan, points=transform_points(m, scan.points),
                    normals=None if scan.normals is None else np.einsum("ij,nj->ni", rot, scan.normals),
                    vertices=None if scan.vertices is None else transform_points(m, scan.vertices))
+
+
+class Described(NamedTuple):
+    """One side's matching input: ``points`` (N, 3) m; ``descriptors`` (N, D), or (V, N, D) with
+    ``views`` (V, 4, 4): descriptor rows of the points moved by each view's transform."""
+
+    points: np.ndarray
+    descriptors: np.ndarray
+    views: np.ndarray | None = None
+
+
+def yaw_turns(n: int, centre: np.ndarray) -> np.ndarray:
+    """(n, 4, 4) rotations about the vertical through ``centre`` by 360 k / n degrees, k = 0..n-1."""
+    out = np.tile(np.eye(4), (n, 1, 1))
+    for k in range(n):
+        a = 2.0 * np.pi * k / n
+        c, s = np.cos(a), np.sin(a)
+        out[k, :2, :2] = [[c, -s], [s, c]]
+        out[k, :3, 3] = centre - out[k, :3, :3] @ centre
+    return out
 
 
 def oriented_normals(points: np.ndarray, radius: float, eyes: np.ndarray) -> np.ndarray:
@@ -211,6 +231,7 @@ class _Run:
         return self._once("supervoxels", run)
 
     def descriptors(self):
+        """Per side, the points that enter the matching and their descriptors (:class:`Described`)."""
         def run():
             cfg, initial = self.cfg, self.initial()
             descriptor = get_descriptor(cfg.descriptor)
@@ -222,6 +243,8 @@ class _Run:
             self.described_points = 0   # points the descriptor ran on, both sides (for s per 100k points)
             dets = (initial.reference_points, initial.rescan_points)
             context = getattr(descriptor, "context_radius", None)  # None: needs the whole scan
+            regional = getattr(descriptor, "regional", False)      # describe(..., where=) runs only what it needs
+            n_views = int(getattr(descriptor, "yaw_views", 1))
             for k, ((pts, cols), det_pts) in enumerate(zip(thinned, dets)):
                 keep = np.ones(len(pts), dtype=bool)
                 if cfg.registration.match_region == "detections":   # each side near its own detections
@@ -234,21 +257,41 @@ class _Run:
                         pts, keep = pts[crop], keep[crop]
                         cols = cols[crop] if cols is not None else None
                 if not keep.any():   # nothing detected on this side (a pair without change): no matches
-                    sides.append((pts[:0], np.zeros((0, 1), dtype=np.float32)))
+                    sides.append(Described(pts[:0], np.zeros((0, 1), dtype=np.float32)))
                     self.prog.report(0.5 * (k + 1))
                     continue
                 normals = oriented_normals(pts, cfg.descriptor.normal_radius, eyes)
-                desc = descriptor.describe(pts, cols, normals)
-                self.described_points += len(pts)
-                sides.append((pts[keep], desc[keep]))
-                self.prog.report(0.5 * (k + 1))
+                kwargs = {"where": keep} if regional else {}
+                # the rescan of a descriptor that is not rotation invariant: also turned about the
+                # vertical through its region's centre, one description per turn
+                turns = yaw_turns(n_views, pts[keep].mean(axis=0)) if k == 1 and n_views > 1 else np.eye(4)[None]
+                descs = []
+                for j, g in enumerate(turns):
+                    moved_pts = transform_points(g, pts)
+                    # the points the descriptor runs on (a regional one: those of the blocks it runs)
+                    self.described_points += descriptor.points_run(moved_pts, keep) if regional else len(pts)
+                    if j == 0 and getattr(descriptor, "skip_structure", False):
+                        # the building (floor, walls...) never moves: out of the matching (the
+                        # network still sees it as context)
+                        desc, labels = descriptor.describe_and_label(moved_pts, cols, normals, **kwargs)
+                        keep = keep & ~np.isin(labels, descriptor.structure_labels())
+                        kwargs = {"where": keep} if regional else {}
+                    else:
+                        desc = descriptor.describe(moved_pts, cols, normals @ g[:3, :3].T, **kwargs)
+                    descs.append(desc[keep])
+                    self.prog.report(0.5 * (k + (j + 1) / len(turns)))
+                if len(turns) == 1:
+                    sides.append(Described(pts[keep], descs[0]))
+                else:
+                    sides.append(Described(pts[keep], np.stack(descs), turns))
             return sides
         return self._once("descriptors", run)
 
     def registration(self):
         def run():
             sides = self.descriptors()
-            return dominant_transforms(sides[0][0], sides[0][1], sides[1][0], sides[1][1], self.cfg.registration)
+            return dominant_transforms(sides[0].points, sides[0].descriptors, sides[1].points, sides[1].descriptors,
+                                       self.cfg.registration, views_b=sides[1].views)
         return self._once("registration", run)
 
     def optimized(self, transforms: list[RigidTransform], key: str):
@@ -337,6 +380,8 @@ def run_methods(reference: str | Path | Scan, rescan: str | Path | Scan, methods
                   **match_stats}
         if "descriptors" in used:
             inputs["descriptor"] = {"name": cfg.descriptor.name, "points": int(run.described_points)}
+            if cfg.descriptor.name == "dgcnn":
+                inputs["descriptor"]["yaw_views"] = cfg.descriptor.dgcnn_yaw_views
         stages = {}
         if keep_stages:
             stages = {"initial_reference": (initial.reference_points, None),
