@@ -262,3 +262,37 @@ def test_where_runs_only_the_needed_blocks_and_keeps_their_rows():
     with pytest.raises(ValueError):
         desc.describe(pts, colors, None, where=where[:-1])
     assert not desc.describe(pts, colors, None, where=np.zeros(len(pts), bool)).any()
+
+
+def test_describe_and_label_is_describe_plus_predict_labels():
+    rng = np.random.default_rng(11)
+    pts = _synthetic_room(rng)
+    desc = DGCNNDescriptor(network=_random_network(12), device="cpu", threads=2)
+    feat, labels = desc.describe_and_label(pts, None, None)
+    np.testing.assert_allclose(feat, desc.describe(pts, None, None), atol=1e-5)
+    np.testing.assert_array_equal(labels, desc.predict_labels(pts, None))
+    assert [S3DIS_CLASSES[i] for i in desc.structure_labels()] == ["ceiling", "floor", "wall", "beam", "column"]
+
+
+@pytest.mark.shared_data
+@pytest.mark.slow
+def test_pipeline_leaves_structure_out_of_the_matching(tmp_path):
+    # on a generated room the trained network labels the floor and the walls as such: with
+    # skip_structure they do not enter the matching, without it they make up much of it
+    from pipeline.pipeline import _Progress, _Run, _as_config
+    from pipeline.synth import SynthConfig, make_pair, write_pair
+    _need(WEIGHTS)
+    write_pair(make_pair(0, SynthConfig()), tmp_path)
+    shares = {}
+    for skip in (False, True):
+        cfg = _as_config({"descriptor": {"name": "dgcnn", "dgcnn_weights": str(WEIGHTS), "dgcnn_yaw_views": 1,
+                                         "dgcnn_skip_structure": skip}})
+        run = _Run(tmp_path / "reference.ply", tmp_path / "rescan.ply", tmp_path / "poses.json", cfg,
+                   _Progress(None), None)
+        sides = run.descriptors()
+        low = [np.mean(s.points[:, 2] < run.ref.points[:, 2].min() + 0.03) for s in sides]
+        shares[skip] = (low, [len(s.points) for s in sides])
+    (low_all, n_all), (low_skip, n_skip) = shares[False], shares[True]
+    assert min(low_all) > 0.15, low_all           # the floor around the changes is matched ...
+    assert max(low_skip) < 0.03, low_skip         # ... unless the network says it is floor
+    assert all(0 < b < a for a, b in zip(n_all, n_skip))

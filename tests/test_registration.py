@@ -252,3 +252,54 @@ def test_yaw_turns():
     rot, _ = _errors(turns[2], np.eye(4))
     assert abs(rot - 90.0) < 1e-6
     np.testing.assert_allclose(turns[:, 2, :3], [[0, 0, 1]] * 8, atol=1e-12)   # about the vertical
+
+
+def test_merge_duplicates_joins_copies_of_one_motion_only():
+    from pipeline.registration import RigidTransform, merge_duplicates
+    rng = np.random.default_rng(12)
+    pts = rng.uniform(0, 1, size=(300, 3))
+    a = _rigid(rng, angle_deg=30.0)
+    near = a.copy()
+    near[:3, 3] += [0.02, 0.0, 0.0]                      # 2 cm off: a copy
+    far = _rigid(rng, angle_deg=30.0)                    # another motion
+    idx = lambda lo, hi: np.stack([np.arange(lo, hi), np.arange(lo, hi)], axis=1)
+    ts = [RigidTransform(near, 40, idx(0, 40)), RigidTransform(a, 100, idx(40, 140)),
+          RigidTransform(far, 60, idx(140, 200))]
+    out = merge_duplicates(ts, pts, tolerance=0.08)
+    assert [t.inliers for t in out] == [140, 60]
+    np.testing.assert_array_equal(out[0].matrix, a)      # the larger one is kept
+    assert len(out[0].inlier_index) == 140
+    assert len(merge_duplicates(ts, pts, tolerance=0.01)) == 3
+
+
+def test_refine_pulls_rough_copies_towards_the_motion():
+    # an object whose matches carry two rough versions of its motion (as from two turned
+    # views: each reference point matched to the scan point nearest to where a motion 12
+    # degrees off puts it): RANSAC returns the rough copies; refine's ICP on the scan points
+    # around each support moves them towards the true motion
+    from scipy.spatial import cKDTree
+    rng = np.random.default_rng(13)
+    g = np.arange(0, 0.8, 0.02)
+    obj = np.array([(x, y, z) for x in g for y in g[:20] for z in (0.0, 0.3)]) + [1, 1, 0]
+    t = np.eye(4)
+    t[:3, :3] = Rotation.from_euler("z", 60, degrees=True).as_matrix()
+    t[:3, 3] = [2.0, 0.5, 0.0]
+    pb = _apply(t, obj)
+    desc_b = rng.normal(size=(len(pb), 8))
+    half = rng.permutation(len(obj)) < len(obj) // 2
+    centre = obj.mean(axis=0)
+    desc_a = np.zeros((len(obj), 8))
+    for part, deg in ((half, 12.0), (~half, -12.0)):
+        rough = t.copy()
+        rough[:3, :3] = Rotation.from_euler("z", 60 + deg, degrees=True).as_matrix()
+        rough[:3, 3] = _apply(t, centre[None])[0] - rough[:3, :3] @ centre
+        _, j = cKDTree(pb).query(_apply(rough, obj[part]))
+        desc_a[part] = desc_b[j]
+    base = dict(inlier_distance=0.03, min_inliers=30, mutual=False)
+    rough_ts, _ = dominant_transforms(obj, desc_a, pb, desc_b, RegistrationConfig(refine=False, **base))
+    fine_ts, _ = dominant_transforms(obj, desc_a, pb, desc_b, RegistrationConfig(refine=True, **base))
+    rough_err = sorted(_errors(r.matrix, t)[0] for r in rough_ts[:2])
+    fine_err = sorted(_errors(r.matrix, t)[0] for r in fine_ts[:2])
+    assert min(rough_err) > 8.0                                  # the two big models are the rough copies
+    assert all(f < 0.7 * r for f, r in zip(fine_err, rough_err))  # refined: clearly nearer the motion
+    assert sum(r.inliers for r in fine_ts) == sum(r.inliers for r in rough_ts)   # no support lost
