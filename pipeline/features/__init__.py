@@ -8,7 +8,13 @@ A descriptor is any object with a ``name`` and a ``describe`` method::
 It is called once per scan, on the whole (thinned) scan, so that descriptors that need
 scene-level context (the DGCNN's room-normalised coordinates) have it. A descriptor with a
 ``context_radius`` (m) attribute is local: the pipeline may call it on a crop that holds
-every point within that radius of the points it needs. Rows must be
+every point within that radius of the points it needs. A descriptor with ``regional =
+True`` takes ``describe(..., where=mask)`` and computes only what the marked rows need
+(the DGCNN runs only the blocks that hold them). Optional attributes the pipeline reads:
+``yaw_views`` (the rescan is described that many times, turned about the vertical, for a
+descriptor that is not rotation invariant) and ``skip_structure`` (the descriptor labels
+points with ``describe_and_label`` and ``structure_labels()`` names the labels that never
+move; those points stay out of the matching). Rows must be
 comparable across the two scans with the L2 distance. :func:`get_descriptor` builds
 the one a :class:`~pipeline.config.DescriptorConfig` names.
 """
