@@ -266,7 +266,6 @@ def refine_transforms(points_a: np.ndarray, points_b: np.ndarray, transforms: li
     within ``radius`` of theirs, correspondences 2x then 1x ``distance``. A refined transform
     replaces the RANSAC one only when it carries more of those points within ``distance``."""
     import open3d as o3d
-    from scipy.spatial import cKDTree
     out = []
     tree_a, tree_b = cKDTree(points_a), cKDTree(points_b)
     est = o3d.pipelines.registration.TransformationEstimationPointToPoint()

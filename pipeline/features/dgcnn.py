@@ -307,6 +307,13 @@ def make_blocks(xyz: np.ndarray, block_size: float = 1.0, stride: float = 0.5) -
 # descriptor
 # ---------------------------------------------------------------------------------------
 
+def _unit_rows(feat: np.ndarray) -> np.ndarray:
+    """``feat`` with every non-zero row scaled to unit L2 norm, in place."""
+    norm = np.linalg.norm(feat, axis=1, keepdims=True)
+    np.divide(feat, norm, out=feat, where=norm > 0)
+    return feat
+
+
 def _default_threads() -> int:
     try:
         return max(1, len(os.sched_getaffinity(0)))
@@ -436,10 +443,7 @@ class DGCNNDescriptor:
         (a row's value is the mean over the blocks that hold it, so the needed rows are the
         same as without ``where``), and the other rows are zero.
         """
-        feat = self._run(points, colors, (self.layer,), where)[self.layer]
-        norm = np.linalg.norm(feat, axis=1, keepdims=True)
-        np.divide(feat, norm, out=feat, where=norm > 0)
-        return feat
+        return _unit_rows(self._run(points, colors, (self.layer,), where)[self.layer])
 
     def points_run(self, points: np.ndarray, where: np.ndarray | None = None) -> int:
         """How many points :meth:`describe` (with ``where``) passes through the network (a point
@@ -457,10 +461,7 @@ class DGCNNDescriptor:
         With ``where``, the labels of the other rows are meaningless (0).
         """
         out = self._run(points, colors, (self.layer, "logits"), where)
-        feat = out[self.layer]
-        norm = np.linalg.norm(feat, axis=1, keepdims=True)
-        np.divide(feat, norm, out=feat, where=norm > 0)
-        return feat, out["logits"].argmax(axis=1).astype(np.int64)
+        return _unit_rows(out[self.layer]), out["logits"].argmax(axis=1).astype(np.int64)
 
     @staticmethod
     def structure_labels() -> np.ndarray:
