@@ -36,9 +36,29 @@ class Settings(BaseSettings):
     max_memory_per_child_kb: int = Field(8_000_000, ge=1024, description="A pool child above this is replaced after its task.")
     webhook_secret: str | None = Field(
         None, description="Standard Webhooks secret ('whsec_' + base64). Default: generated once into <data_dir>/webhook_secret.")
+    webhook_allow_private: bool = Field(
+        False, description="Let callback_url point at loopback and private addresses (on-premises receivers). "
+        "Link-local, metadata, multicast, unspecified and reserved addresses stay refused.")
     webhook_max_attempts: int = Field(6, ge=1)
     webhook_backoff_s: float = Field(2.0, gt=0, description="First retry delay; doubles each time.")
     webhook_timeout_s: float = Field(10.0, gt=0)
+    heartbeat_interval_s: float = Field(10.0, gt=0, description="A running job's worker writes a heartbeat this often.")
+    heartbeat_timeout_s: float = Field(
+        60.0, gt=0, description="A running job whose heartbeat is older than this has lost its worker: the "
+        "reconciler queues it again (attempts counted), cancel and DELETE end it at once.")
+    reconcile_interval_s: float = Field(
+        15.0, gt=0, description="How often each worker's reconciler looks for lost jobs (stale heartbeats; queued "
+        "jobs without a broker message).")
+    queued_grace_s: float = Field(
+        30.0, gt=0, description="A queued job older than this without a message in the broker is sent again.")
+    broker_timeout_s: float = Field(
+        4.0, gt=0, le=30, description="Submitting to the broker gives up after this (503 broker_unavailable).")
+    body_timeout_s: float = Field(
+        30.0, gt=0, description="An upload that sends nothing for this long is answered 408 and dropped.")
+    max_concurrent_uploads: int = Field(
+        64, ge=1, description="Uploads streamed at once per API process; more are answered 503 at once.")
+    metrics_token: str | None = Field(
+        None, description="Bearer token for /metrics; unset: /metrics answers 403 (it is for operators only).")
     sse_poll_s: float = Field(0.5, gt=0, description="How often an SSE stream looks at the job.")
     log_level: str = "INFO"
     log_json: bool = True
@@ -49,6 +69,8 @@ class Settings(BaseSettings):
             raise ValueError("OCM_VISIBILITY_TIMEOUT_S must be above OCM_TIME_LIMIT_S (else Redis redelivers running jobs)")
         if self.soft_time_limit_s >= self.time_limit_s:
             raise ValueError("OCM_SOFT_TIME_LIMIT_S must be below OCM_TIME_LIMIT_S")
+        if self.heartbeat_timeout_s < 2 * self.heartbeat_interval_s:
+            raise ValueError("OCM_HEARTBEAT_TIMEOUT_S must be at least twice OCM_HEARTBEAT_INTERVAL_S")
         return self
 
     @property

@@ -13,7 +13,7 @@ from celery.exceptions import SoftTimeLimitExceeded
 from pydantic import ValidationError
 
 from pipeline import Cancelled, InputError, detect_changes
-from service import jobstore
+from service import jobstore, netguard
 from service.db import CANCELLED, FAILED, SUCCEEDED, migrate
 from service.logs import job_id_var
 from service.maintenance import cleanup as _cleanup
@@ -141,18 +141,32 @@ def _notify(settings, job_id: str) -> None:
         _deliver(settings, job_id, f"msg_{job_id}_{job.status}", 1)
 
 
-def _deliver(settings, job_id: str, msg_id: str, attempt: int) -> None:
-    """One delivery attempt; on failure the next is scheduled with exponential backoff."""
+def _deliver(settings, job_id: str, msg_id: str, attempt: int, resolver=None) -> None:
+    """One delivery attempt; on failure the next is scheduled with exponential backoff.
+
+    The target is checked again here (its name may resolve elsewhere now: DNS rebinding) and the
+    request goes to the checked address itself, never to a second lookup; no redirects, no proxy."""
     job = jobstore.get(settings.db_url, job_id)
     if job is None or not job.callback_url:
         return
+    try:
+        target = netguard.check_url(job.callback_url, settings.webhook_allow_private, resolver=resolver)
+    except netguard.UnsafeURL as e:
+        if e.retryable and attempt < settings.webhook_max_attempts:
+            return _retry(settings, job_id, msg_id, attempt, str(e))
+        jobstore.set_webhook(settings.db_url, job_id, "refused", attempt)
+        log.warning("webhook refused: %s", e, extra={"job_id": job_id, "attempt": attempt})
+        return
     body, headers = signed_request(webhook_secret(settings), jobstore.to_out(job).model_dump(mode="json"), msg_id)
+    headers["host"] = target.host_header
     ok, detail = False, ""
     try:
-        r = httpx.post(job.callback_url, content=body, headers=headers, timeout=settings.webhook_timeout_s,
-                       follow_redirects=False)
+        with httpx.Client(timeout=settings.webhook_timeout_s, follow_redirects=False, trust_env=False) as client:
+            req = client.build_request("POST", target.pinned_url(), content=body, headers=headers,
+                                       extensions={"sni_hostname": target.host} if target.scheme == "https" else {})
+            r = client.send(req)
         ok, detail = 200 <= r.status_code < 300, str(r.status_code)
-    except httpx.HTTPError as e:
+    except (httpx.HTTPError, httpx.InvalidURL, ValueError) as e:
         detail = type(e).__name__
     if ok:
         jobstore.set_webhook(settings.db_url, job_id, "delivered", attempt)
@@ -162,6 +176,10 @@ def _deliver(settings, job_id: str, msg_id: str, attempt: int) -> None:
         jobstore.set_webhook(settings.db_url, job_id, "failed", attempt)
         log.warning("webhook gave up: %s", detail, extra={"job_id": job_id, "attempt": attempt})
         return
+    _retry(settings, job_id, msg_id, attempt, detail)
+
+
+def _retry(settings, job_id: str, msg_id: str, attempt: int, detail: str) -> None:
     jobstore.set_webhook(settings.db_url, job_id, "retrying", attempt)
     delay = settings.webhook_backoff_s * 2 ** (attempt - 1)
     log.info("webhook failed (%s), retry in %.1fs", detail, delay, extra={"job_id": job_id, "attempt": attempt})

@@ -12,13 +12,13 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, Depends, Header, Path as PathParam, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse, Response
-from pydantic import AnyHttpUrl, TypeAdapter, ValidationError
+from pydantic import ValidationError
 from sqlalchemy import delete, select
 from sqlalchemy.exc import IntegrityError
 from sse_starlette.sse import EventSourceResponse
 
 from pipeline.config import PipelineConfig  # pydantic only: the service imports no other pipeline module
-from service import jobstore
+from service import jobstore, netguard
 from service.auth import Caller, current_caller
 from service.db import FINAL_STATES, QUEUED, RUNNING, SUCCEEDED, Job, new_id, session_scope
 from service.problems import PROBLEM_JSON, Problem
@@ -34,9 +34,6 @@ JobId = Annotated[str, PathParam(pattern=r"^[0-9a-f]{32}$", description="Job id 
 
 def _problems(*codes: int) -> dict:
     return {c: {"model": ProblemDetail, "content": {PROBLEM_JSON: {}}} for c in codes}
-
-
-_URL = TypeAdapter(AnyHttpUrl)
 
 
 def _form_schema() -> dict:
@@ -115,9 +112,9 @@ async def submit(request: Request, caller: Annotated[Caller, Depends(current_cal
         callback = parsed.fields.get("callback_url") or None
         if callback:
             try:
-                _URL.validate_python(callback)
-            except ValidationError:
-                raise Problem(422, "callback_url must be an http(s) URL.", "bad_callback_url")
+                await run_in_threadpool(netguard.check_url, callback, settings.webhook_allow_private)
+            except netguard.UnsafeURL as e:
+                raise Problem(422, f"callback_url refused: {e}.", "bad_callback_url")
         label = parsed.fields.get("label") or None
 
         if idempotency_key:

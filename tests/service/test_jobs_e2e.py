@@ -20,7 +20,9 @@ SECRET = "whsec_" + "MfKQ9r8GKYqrTwjUPD8ILPZIo2LaLaSw"
 
 @pytest.fixture(scope="module")
 def svc(deployment_factory):
-    d = deployment_factory("sqlite", OCM_WEBHOOK_SECRET=SECRET, OCM_WEBHOOK_BACKOFF_S=0.5)
+    # the webhook receiver is on 127.0.0.1: allowed only by the operator setting for private targets
+    d = deployment_factory("sqlite", OCM_WEBHOOK_SECRET=SECRET, OCM_WEBHOOK_BACKOFF_S=0.5,
+                           OCM_WEBHOOK_ALLOW_PRIVATE="true")
     d.start_api()
     d.start_worker(concurrency=1)
     d.key = d.new_key("e2e")
