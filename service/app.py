@@ -28,8 +28,10 @@ def create_app(settings: Settings | None = None, migrate_db: bool = True) -> Fas
     app.state.settings = settings
     app.state.storage = Storage(settings.data_dir)
     app.state.metrics = Metrics(settings)
+    app.state.uploads_in_flight = 0
     if migrate_db:
         app.state.storage.ensure()
+        app.state.storage.remove_dead_uploads()  # left by a crashed API process on this host
         migrate(settings.db_url)
     problems.install(app)
     app.add_middleware(MetricsMiddleware)

@@ -12,16 +12,20 @@ CLEANUP = "ocm.cleanup"
 
 
 @lru_cache(maxsize=8)
-def producer(broker_url: str) -> Celery:
+def producer(broker_url: str, timeout_s: float = 4.0) -> Celery:
     app = Celery("ocm-api", broker=broker_url)
-    app.conf.update(broker_connection_retry_on_startup=False, broker_connection_timeout=3,
-                    broker_transport_options={"max_retries": 1}, task_serializer="json")
+    t = max(0.5, timeout_s / 2)
+    app.conf.update(broker_connection_retry_on_startup=False, broker_connection_timeout=t,
+                    broker_transport_options={"max_retries": 1, "socket_timeout": t, "socket_connect_timeout": t},
+                    broker_pool_limit=16, task_serializer="json")
     return app
 
 
-def enqueue_job(broker_url: str, queue: str, job_id: str) -> None:
-    producer(broker_url).send_task(RUN_JOB, args=[job_id], queue=queue, retry=True,
-                                   retry_policy={"max_retries": 2, "interval_start": 0.2, "interval_step": 0.5})
+def enqueue_job(broker_url: str, queue: str, job_id: str, timeout_s: float = 4.0) -> None:
+    """Send the job's id to the workers; raises when the broker does not take it within about timeout_s."""
+    producer(broker_url, timeout_s).send_task(RUN_JOB, args=[job_id], queue=queue, retry=True,
+                                              retry_policy={"max_retries": 1, "interval_start": 0.1,
+                                                            "interval_step": 0.2, "interval_max": 0.5})
 
 
 def broker_ping(broker_url: str, queue: str) -> int | None:

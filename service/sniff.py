@@ -1,8 +1,14 @@
-"""What a file is, from its first bytes (never from its name): geometry formats and JSON."""
+"""What a file is, from its first bytes (never from its name): geometry formats and JSON.
+
+Formats with a binary body are recognised by their signature and header, so their binary data
+may follow (binary PLY, binary and binary_compressed PCD, GLB, NPY, binary OFF); the text-only
+formats (OBJ, XYZ, JSON) must be text: UTF-8 without NUL bytes.
+"""
 
 from __future__ import annotations
 
 import re
+import struct
 
 GEOMETRY = ("ply", "obj", "glb", "off", "pcd", "xyz", "npy")
 SNIFF_BYTES = 4096
@@ -10,19 +16,78 @@ SNIFF_BYTES = 4096
 _NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 _XYZ_LINE = re.compile(rf"^\s*{_NUM}(?:[\s,;]+{_NUM}){{2,}}\s*$")
 _OBJ_KEYS = ("v", "vn", "vt", "f", "o", "g", "s", "mtllib", "usemtl", "l", "p", "vp")
+_PLY_FORMAT = re.compile(rb"^format[ \t]+(ascii|binary_little_endian|binary_big_endian)[ \t]+1\.0[ \t]*\r?$", re.M)
+_PLY_HEADER_KEYS = (b"format", b"comment", b"obj_info", b"element", b"property", b"end_header")
+_PCD_KEYS = {"VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS", "DATA"}
+_PCD_DATA = re.compile(rb"^DATA[ \t]+(ascii|binary|binary_compressed)[ \t]*\r?$", re.M)
+_OFF_FIRST = re.compile(r"^(?:ST)?C?N?4?n?OFF(?:\s+BINARY)?$|^(?:ST)?C?N?4?n?OFF\s+\d")
+
+
+def _ply(head: bytes) -> bool:
+    if not (head.startswith(b"ply\n") or head.startswith(b"ply\r\n")):
+        return False
+    end = head.find(b"end_header")
+    header = head[: end if end >= 0 else len(head)]
+    if not _PLY_FORMAT.search(header):
+        return False
+    lines = [ln.strip() for ln in header.split(b"\n")[1:]]
+    if end < 0 and len(head) >= SNIFF_BYTES:  # the header goes on past the window: its last line may be cut
+        lines = lines[:-1]
+    return all(not ln or ln.split(None, 1)[0] in _PLY_HEADER_KEYS for ln in lines)
+
+
+def _pcd(head: bytes) -> bool:
+    m = _PCD_DATA.search(head)
+    if m is None:
+        return False
+    try:
+        header = head[: m.start()].decode("ascii")
+    except UnicodeDecodeError:
+        return False
+    keys = []
+    for ln in header.splitlines():
+        ln = ln.strip()
+        if not ln or ln.startswith("#"):
+            continue
+        keys.append(ln.split(None, 1)[0])
+    return bool(keys) and all(k in _PCD_KEYS for k in keys) and "FIELDS" in keys
+
+
+def _glb(head: bytes) -> bool:
+    if len(head) < 12 or not head.startswith(b"glTF"):
+        return False
+    version, length = struct.unpack_from("<II", head, 4)
+    return version in (1, 2) and length >= 12
+
+
+def _npy(head: bytes) -> bool:
+    return len(head) >= 10 and head.startswith(b"\x93NUMPY") and head[6] in (1, 2, 3)
+
+
+def _off(head: bytes) -> bool:
+    first = head.split(b"\n", 1)[0].strip()
+    try:
+        text = first.decode("ascii")
+    except UnicodeDecodeError:
+        return False
+    return bool(_OFF_FIRST.match(text))
 
 
 def sniff(head: bytes) -> str | None:
     """'ply', 'obj', 'glb', 'off', 'pcd', 'xyz', 'npy', 'json', or None for anything else."""
     if not head:
         return None
-    if head.startswith(b"ply\n") or head.startswith(b"ply\r\n"):
+    if _ply(head):
         return "ply"
-    if head.startswith(b"glTF"):
+    if _glb(head):
         return "glb"
-    if head.startswith(b"\x93NUMPY"):
+    if _npy(head):
         return "npy"
-    if b"\x00" in head:
+    if _off(head.lstrip(b" \t\r\n")):
+        return "off"
+    if _pcd(head):
+        return "pcd"
+    if b"\x00" in head:  # the text formats below never hold NUL bytes
         return None
     try:
         text = head.decode("utf-8")
@@ -35,17 +100,13 @@ def sniff(head: bytes) -> str | None:
         return None
     if stripped[0] in "{[":
         return "json"
-    first = stripped.split("\n", 1)[0].strip()
-    if first in ("OFF", "COFF", "NOFF", "CNOFF", "STOFF") or re.match(r"^(C|N|ST)?OFF\s+\d", first):
-        return "off"
     lines = [ln.strip() for ln in stripped.splitlines()]
     if len(text) >= SNIFF_BYTES:  # the last line may be cut
         lines = lines[:-1] or lines
     content = [ln for ln in lines if ln and not ln.startswith("#")]
     comments = [ln for ln in lines if ln.startswith("#")]
-    if any(ln.upper().startswith("# .PCD") for ln in comments) or (content and content[0].startswith("VERSION")
-                                                                    and any(ln.startswith("FIELDS") for ln in content)):
-        return "pcd"
+    if any(ln.upper().startswith("# .PCD") for ln in comments) and content and content[0].split(None, 1)[0] in _PCD_KEYS:
+        return "pcd"  # a PCD header longer than the window
     if content and all(ln.split(None, 1)[0] in _OBJ_KEYS for ln in content) and any(
             ln.startswith("v ") for ln in content):
         return "obj"

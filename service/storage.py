@@ -16,6 +16,8 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import socket
+import stat
 import tempfile
 import time
 import uuid
@@ -35,10 +37,25 @@ class Storage:
 
     # folders -----------------------------------------------------------------
     def new_upload_dir(self) -> Path:
+        """uploads/<host>.<pid>.<random>: a crashed process's half-written uploads can be told apart."""
         self.ensure()
-        d = self.uploads / uuid.uuid4().hex
+        d = self.uploads / f"{_HOST}.{os.getpid()}.{uuid.uuid4().hex}"
         d.mkdir()
         return d
+
+    def remove_dead_uploads(self) -> int:
+        """Remove staged uploads of API processes on this host that are gone (an API crash mid-upload)."""
+        n = 0
+        if not self.uploads.exists():
+            return 0
+        for p in self.uploads.iterdir():
+            host, _, rest = p.name.partition(".")
+            pid = rest.partition(".")[0]
+            if host != _HOST or not pid.isdigit() or int(pid) == os.getpid() or _pid_alive(int(pid)):
+                continue
+            shutil.rmtree(p, ignore_errors=True)
+            n += 1
+        return n
 
     def job_dir(self, job_id: str) -> Path:
         return self.jobs / job_id
@@ -65,28 +82,67 @@ class Storage:
             shutil.rmtree(trash, ignore_errors=True)
 
     def resolve_result_file(self, job_id: str, rel: str) -> Path | None:
-        """A file inside the job's result folder, or None (also for any path escaping it)."""
-        base = self.result_dir(job_id).resolve()
+        """A regular file inside the job's result folder, or None.
+
+        None also for a path escaping the folder, a symbolic link anywhere on the way (a link
+        planted in a result folder never leads out of it), anything that is not a regular file,
+        and names the file system refuses (too long, NUL)."""
+        base = self.result_dir(job_id)
+        parts = [p for p in rel.split("/") if p not in ("", ".")]
+        if not parts or rel.endswith("/") or any(p == ".." or "\0" in p for p in parts):
+            return None
+        cur = base
         try:
-            p = (base / rel).resolve()
-        except (OSError, ValueError):
+            if not stat.S_ISDIR(os.lstat(base).st_mode):
+                return None
+            for i, part in enumerate(parts):
+                cur = cur / part
+                mode = os.lstat(cur).st_mode
+                last = i == len(parts) - 1
+                if stat.S_ISLNK(mode) or (last and not stat.S_ISREG(mode)) or (not last and not stat.S_ISDIR(mode)):
+                    return None
+        except (OSError, ValueError):  # ENOENT, ENAMETOOLONG, ENOTDIR, ...
             return None
-        if base != p and base not in p.parents:
-            return None
-        return p if p.is_file() else None
+        return cur
+
+    def result_files(self, job_id: str) -> list[tuple[Path, str]]:
+        """Every regular file under the result folder (links neither followed nor listed), sorted."""
+        base = self.result_dir(job_id)
+        out = []
+        for root, dirs, files in os.walk(base, followlinks=False):
+            dirs[:] = sorted(d for d in dirs if not os.path.islink(os.path.join(root, d)))
+            for name in files:
+                p = Path(root) / name
+                try:
+                    if stat.S_ISREG(os.lstat(p).st_mode):
+                        out.append((p, p.relative_to(base).as_posix()))
+                except OSError:
+                    continue
+        return sorted(out, key=lambda t: t[1])
 
     def archive(self, job_id: str) -> Path:
-        """The result folder as a zip, made once (atomically) and kept beside it."""
+        """The result folder's regular files as a zip, made once (atomically) and kept beside it."""
         target = self.job_dir(job_id) / "archive.zip"
-        if target.exists():
+        if target.is_symlink():  # never ours: made anew
+            target.unlink()
+        elif target.exists():
             return target
-        base = self.result_dir(job_id)
         fd, tmp = tempfile.mkstemp(prefix=".archive-", suffix=".zip", dir=self.job_dir(job_id))
         try:
             with os.fdopen(fd, "wb") as fh, zipfile.ZipFile(fh, "w", zipfile.ZIP_DEFLATED) as zf:
-                for p in sorted(base.rglob("*")):
-                    if p.is_file():
-                        zf.write(p, p.relative_to(base).as_posix())
+                for p, rel in self.result_files(job_id):
+                    try:  # opened without following a link swapped in meanwhile
+                        src = os.open(p, os.O_RDONLY | os.O_NOFOLLOW)
+                    except OSError:
+                        continue
+                    with os.fdopen(src, "rb") as sfh:
+                        st = os.fstat(sfh.fileno())
+                        if not stat.S_ISREG(st.st_mode):
+                            continue
+                        info = zipfile.ZipInfo.from_file(p, rel)
+                        info.compress_type = zipfile.ZIP_DEFLATED
+                        with zf.open(info, "w") as dst:
+                            shutil.copyfileobj(sfh, dst, 1 << 20)
             os.replace(tmp, target)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
@@ -108,6 +164,23 @@ class Storage:
     def sweep_trash(self) -> None:
         for p in self.root.glob(".trash-*"):
             shutil.rmtree(p, ignore_errors=True)
+
+
+_HOST = socket.gethostname().replace(".", "_") or "host"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        with open(f"/proc/{pid}/stat") as fh:  # a zombie is gone
+            return fh.read().rsplit(")", 1)[-1].split()[0] != "Z"
+    except OSError:
+        return True
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:

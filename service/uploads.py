@@ -12,9 +12,12 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import asyncio
+
 from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.requests import ClientDisconnect, Request
 
+from service.jsondepth import DepthGauge, TooDeep
 from service.problems import Problem
 from service.sniff import GEOMETRY, SNIFF_BYTES, sniff
 
@@ -26,6 +29,9 @@ FILE_FIELDS = {
 }
 TEXT_FIELDS = {"config": 1 << 20, "callback_url": 2000, "label": 500}
 DRAIN_LIMIT = 64 << 20  # after refusing, read at most this much more so the client sees the answer
+DRAIN_TIMEOUT_S = 5.0
+MAX_BOUNDARY = 70  # RFC 2046
+MAX_PART_HEADER = 8 << 10  # bytes of one part's headers
 
 
 @dataclass
@@ -39,6 +45,7 @@ class _Part:
     sha: object = field(default_factory=hashlib.sha256)
     kind: str | None = None
     text: bytearray = field(default_factory=bytearray)
+    depth: DepthGauge | None = None  # JSON parts: nesting counted as the bytes arrive
 
 
 @dataclass
@@ -67,9 +74,15 @@ class _Collector:
 
     def on_header_field(self, data, start, end):
         self.hname += data[start:end]
+        self._header_room()
 
     def on_header_value(self, data, start, end):
         self.hval += data[start:end]
+        self._header_room()
+
+    def _header_room(self):
+        if len(self.hname) + len(self.hval) + sum(len(k) + len(v) for k, v in self.headers.items()) > MAX_PART_HEADER:
+            raise Problem(400, f"A part's headers are longer than {MAX_PART_HEADER} bytes.", "bad_multipart")
 
     def on_header_end(self):
         self.headers[bytes(self.hname).decode("latin-1").lower()] = bytes(self.hval)
@@ -91,6 +104,8 @@ class _Collector:
         if name in FILE_FIELDS:
             part.path = self.staging / f".{name}.part"
             part.fh = open(part.path, "wb")
+            if "json" in FILE_FIELDS[name]:  # dropped once the part is sniffed as something else
+                part.depth = DepthGauge()
 
     def on_part_data(self, data, start, end):
         part = self.cur
@@ -105,6 +120,8 @@ class _Collector:
         if part.size > self.max_bytes:
             raise Problem(413, f"File {part.name!r} exceeds the upload limit of {self.max_bytes} bytes.",
                           "file_too_large", max_bytes=self.max_bytes)
+        if part.depth is not None:
+            self._feed_depth(part, chunk)
         if part.kind is None:
             part.head += chunk[: SNIFF_BYTES - len(part.head)]
             if len(part.head) >= SNIFF_BYTES:
@@ -123,6 +140,9 @@ class _Collector:
         if part.kind is None:
             self._check_kind(part)
         part.fh.close()
+        if part.depth is not None and (part.depth.depth or part.depth.in_string):
+            raise Problem(422, f"File {part.name!r} is not complete JSON (unclosed brackets or string).",
+                          "bad_json", field=part.name)
         part.fh = None
         ext = "json" if part.kind == "json" else part.kind
         final = self.staging / f"{part.name}.{ext}"
@@ -139,19 +159,31 @@ class _Collector:
             raise Problem(415, f"File {part.name!r} is {what}, not one of: {', '.join(allowed)}.",
                           "unsupported_media_type", field=part.name, detected=kind)
         part.kind = kind
+        if kind != "json":
+            part.depth = None
+
+    def _feed_depth(self, part: _Part, data: bytes):
+        try:
+            part.depth.feed(data)
+        except TooDeep as e:
+            raise Problem(422, f"File {part.name!r}: {e}.", "bad_json", field=part.name)
 
     def close(self):
         if self.cur is not None and self.cur.fh is not None:
             self.cur.fh.close()
 
 
-async def parse_job_upload(request: Request, staging: Path, max_bytes: int) -> ParsedUpload:
+async def parse_job_upload(request: Request, staging: Path, max_bytes: int,
+                           body_timeout_s: float = 30.0) -> ParsedUpload:
     ctype, opts = parse_options_header(request.headers.get("content-type", ""))
     if ctype != b"multipart/form-data":
         raise Problem(415, "POST /v1/jobs takes multipart/form-data.", "unsupported_media_type")
     boundary = opts.get(b"boundary")
     if not boundary:
-        raise Problem(400, "multipart/form-data without a boundary.", "bad_request")
+        raise Problem(400, "multipart/form-data without a boundary.", "bad_multipart")
+    if len(boundary) > MAX_BOUNDARY:
+        raise Problem(400, f"The multipart boundary is longer than {MAX_BOUNDARY} characters (RFC 2046).",
+                      "bad_multipart")
     declared = request.headers.get("content-length")
     ceiling = len(FILE_FIELDS) * max_bytes + sum(TEXT_FIELDS.values()) + (1 << 20)
     if declared and declared.isdigit() and int(declared) > ceiling:  # cannot fit: refuse before reading
@@ -160,23 +192,34 @@ async def parse_job_upload(request: Request, staging: Path, max_bytes: int) -> P
     col = _Collector(staging, max_bytes)
     callbacks = {k: getattr(col, k) for k in ("on_part_begin", "on_part_data", "on_part_end", "on_header_field",
                                               "on_header_value", "on_header_end", "on_headers_finished")}
-    parser = MultipartParser(boundary, callbacks)
     stream = request.stream()
     try:
-        async for chunk in stream:
+        parser = MultipartParser(boundary, callbacks)
+        while True:
+            try:
+                chunk = await asyncio.wait_for(stream.__anext__(), body_timeout_s)
+            except StopAsyncIteration:
+                break
+            except asyncio.TimeoutError:
+                raise Problem(408, f"The upload sent nothing for {body_timeout_s:g} s.", "request_timeout",
+                              {"Connection": "close"})
             if chunk:
                 parser.write(chunk)
         parser.finalize()
-    except Problem:
+    except Problem as e:
         col.close()
-        await _drain(stream)
+        if e.status != 408:
+            await _drain(stream)
         raise
     except ClientDisconnect:
         col.close()
         raise Problem(400, "The client went away during the upload.", "client_disconnected")
+    except RecursionError:
+        col.close()
+        raise Problem(400, "Malformed multipart body.", "bad_multipart", {"Connection": "close"})
     except Exception as e:  # malformed multipart
         col.close()
-        raise Problem(400, f"Malformed multipart body: {e}", "bad_multipart")
+        raise Problem(400, f"Malformed multipart body: {str(e)[:200]}", "bad_multipart", {"Connection": "close"})
     finally:
         col.close()
     digest = hashlib.sha256(json.dumps(
@@ -185,11 +228,17 @@ async def parse_job_upload(request: Request, staging: Path, max_bytes: int) -> P
 
 
 async def _drain(stream) -> None:
+    """Read (and drop) a little more of a refused body, so the client sees the answer; bounded."""
     n = 0
-    try:
+
+    async def run():
+        nonlocal n
         async for chunk in stream:
             n += len(chunk)
             if n > DRAIN_LIMIT:
                 break
+
+    try:
+        await asyncio.wait_for(run(), DRAIN_TIMEOUT_S)
     except Exception:
         pass

@@ -7,18 +7,21 @@ import json
 import logging
 import os
 import shutil
+from email.utils import parsedate_to_datetime
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, Header, Path as PathParam, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse, Response
+from starlette.responses import MalformedRangeHeader, RangeNotSatisfiable
 from pydantic import ValidationError
 from sqlalchemy import delete, select
 from sqlalchemy.exc import IntegrityError
 from sse_starlette.sse import EventSourceResponse
 
 from pipeline.config import PipelineConfig  # pydantic only: the service imports no other pipeline module
-from service import jobstore, netguard
+from service import jobstore, limits, netguard
+from service.jsondepth import TooDeep, check_depth
 from service.auth import Caller, current_caller
 from service.db import FINAL_STATES, QUEUED, RUNNING, SUCCEEDED, Job, new_id, session_scope
 from service.problems import PROBLEM_JSON, Problem
@@ -88,27 +91,27 @@ async def submit(request: Request, caller: Annotated[Caller, Depends(current_cal
 
     if not idempotency_key:  # refuse before the upload (a replay is answered whatever the quota)
         await check_quota()
+    if app.state.uploads_in_flight >= settings.max_concurrent_uploads:
+        raise Problem(503, f"{settings.max_concurrent_uploads} uploads are streaming already; retry shortly.",
+                      "too_many_uploads", {"Retry-After": "5"})
+    app.state.uploads_in_flight += 1
+    try:
+        return await _submit(request, caller, idempotency_key, check_quota)
+    finally:
+        app.state.uploads_in_flight -= 1
+
+
+async def _submit(request: Request, caller: Caller, idempotency_key: str | None, check_quota):
+    app = request.app
+    settings, storage = app.state.settings, app.state.storage
     staging = await run_in_threadpool(storage.new_upload_dir)
     committed = False
     try:
-        parsed = await parse_job_upload(request, staging, settings.max_upload_bytes)
+        parsed = await parse_job_upload(request, staging, settings.max_upload_bytes, settings.body_timeout_s)
         for req in ("reference", "rescan"):
             if req not in parsed.files:
                 raise Problem(422, f"The file {req!r} is required.", "missing_field", field=req)
-        config = None
-        if parsed.fields.get("config", "").strip():
-            try:
-                config = json.loads(parsed.fields["config"])
-            except json.JSONDecodeError as e:
-                raise Problem(422, f"config is not JSON: {e}", "bad_config")
-            if not isinstance(config, dict):
-                raise Problem(422, "config must be a JSON object.", "bad_config")
-            try:
-                PipelineConfig.model_validate(config)
-            except ValidationError as e:
-                raise Problem(422, "config does not validate: " + "; ".join(
-                    f"{'.'.join(map(str, err['loc']))}: {err['msg']}" for err in e.errors()), "bad_config",
-                    errors=[{"loc": list(map(str, err["loc"])), "msg": err["msg"]} for err in e.errors()])
+        config = _parse_config(parsed.fields.get("config", ""))
         callback = parsed.fields.get("callback_url") or None
         if callback:
             try:
@@ -141,10 +144,12 @@ async def submit(request: Request, caller: Annotated[Caller, Depends(current_cal
             if prior is None or prior.request_hash != parsed.digest:
                 raise Problem(422, "This Idempotency-Key was used with another payload.", "idempotency_mismatch")
             return _accepted(prior, replayed=True)
-        try:
-            await run_in_threadpool(enqueue_job, settings.broker_url, settings.queue, job_id)
-        except Exception as e:
-            log.error("broker unavailable, job withdrawn: %s", e, extra={"job_id": job_id})
+        try:  # bounded: a hung broker (SIGSTOP, a dead link) is answered 503 in time, not after minutes
+            await asyncio.wait_for(run_in_threadpool(enqueue_job, settings.broker_url, settings.queue, job_id,
+                                                     settings.broker_timeout_s), settings.broker_timeout_s)
+        except (Exception, asyncio.TimeoutError) as e:
+            log.error("broker unavailable, job withdrawn: %s", type(e).__name__ if isinstance(e, asyncio.TimeoutError)
+                      else e, extra={"job_id": job_id})
             await run_in_threadpool(_withdraw, settings.db_url, storage, job_id)
             raise Problem(503, "The job queue is unavailable; nothing was queued, retry later.",
                           "broker_unavailable", {"Retry-After": "10"})
@@ -155,6 +160,32 @@ async def submit(request: Request, caller: Annotated[Caller, Depends(current_cal
     finally:
         if not committed:
             await run_in_threadpool(shutil.rmtree, staging, True)
+
+
+def _parse_config(text: str) -> dict | None:
+    """The config field: a JSON object the pipeline's model accepts, within the service's bounds; else 422."""
+    if not text.strip():
+        return None
+    try:
+        check_depth(text, 32)
+        config = json.loads(text)
+    except TooDeep as e:
+        raise Problem(422, f"config: {e}.", "bad_config")
+    except (json.JSONDecodeError, RecursionError) as e:
+        raise Problem(422, f"config is not JSON: {str(e)[:200]}", "bad_config")
+    if not isinstance(config, dict):
+        raise Problem(422, "config must be a JSON object.", "bad_config")
+    try:
+        model = PipelineConfig.model_validate(config)
+    except ValidationError as e:
+        raise Problem(422, "config does not validate: " + "; ".join(
+            f"{'.'.join(map(str, err['loc']))}: {err['msg']}" for err in e.errors())[:2000], "bad_config",
+            errors=[{"loc": list(map(str, err["loc"])), "msg": err["msg"]} for err in e.errors()[:50]])
+    bad = limits.violations(model, config)
+    if bad:
+        raise Problem(422, "config is out of this service's bounds: " + "; ".join(
+            f"{'.'.join(b['loc'])}: {b['msg']}" for b in bad), "bad_config", errors=bad)
+    return config
 
 
 def _by_idempotency_key(db_url: str, tenant: str, key: str) -> Job | None:
@@ -259,24 +290,63 @@ def _succeeded(request: Request, caller: Caller, job_id: str) -> Job:
     return job
 
 
+def _etag_matches(header: str, etag: str) -> bool:
+    """If-None-Match: '*' or a list of entity tags, compared weakly (RFC 9110 13.1.2)."""
+    if header.strip() == "*":
+        return True
+    strong = etag[2:] if etag.startswith("W/") else etag
+    for tag in header.split(","):
+        tag = tag.strip()
+        if tag.startswith("W/"):
+            tag = tag[2:]
+        if tag == strong:
+            return True
+    return False
+
+
 def _file(request: Request, path, media_type: str, filename: str | None = None) -> Response:
-    st = os.stat(path)
+    try:
+        st = os.stat(path)
+    except OSError:
+        raise Problem(404, "The file is gone.", "not_found")
     resp = FileResponse(path, media_type=media_type, stat_result=st, filename=filename)
+    etag = resp.headers["etag"]
     inm = request.headers.get("if-none-match")
-    if inm and resp.headers.get("etag") in [t.strip() for t in inm.split(",")] + (["*"] if inm.strip() == "*" else []):
-        return Response(status_code=304, headers={"etag": resp.headers["etag"]})
+    if inm is not None:
+        if _etag_matches(inm, etag):
+            return Response(status_code=304, headers={"etag": etag, "last-modified": resp.headers["last-modified"]})
+    else:
+        ims = request.headers.get("if-modified-since")
+        if ims:
+            try:
+                since = parsedate_to_datetime(ims)
+            except (TypeError, ValueError, IndexError):
+                since = None
+            if since is not None and since.tzinfo is not None and int(st.st_mtime) <= since.timestamp():
+                return Response(status_code=304, headers={"etag": etag, "last-modified": resp.headers["last-modified"]})
+    rng = request.headers.get("range")
+    if rng is not None:  # Starlette answers these two in text/plain: check first, answer problem+json
+        if_range = request.headers.get("if-range")
+        if if_range is None or resp._should_use_range(if_range):
+            try:
+                FileResponse._parse_range_header(rng, st.st_size)
+            except MalformedRangeHeader as e:
+                raise Problem(400, f"Malformed Range header: {e.content}", "bad_range")
+            except RangeNotSatisfiable:
+                raise Problem(416, f"The range is outside the file ({st.st_size} bytes).", "range_not_satisfiable",
+                              {"Content-Range": f"bytes */{st.st_size}"})
     return resp
 
 
 _FILE_RESPONSES = {200: {"content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}},
                    206: {"description": "Partial content (Range)"}, 304: {"description": "Not modified (ETag)"},
-                   **_problems(401, 404, 409, 422)}
+                   **_problems(400, 401, 404, 409, 416, 422)}
 
 
 @router.get("/{job_id}/result", summary="The pipeline's result.json (409 until succeeded)",
             response_class=Response,
             responses={200: {"content": {"application/json": {"schema": {"type": "object"}}}},
-                       **_problems(401, 404, 409, 422)})
+                       **_problems(400, 401, 404, 409, 416, 422)})
 def get_result(request: Request, job_id: JobId, caller: Annotated[Caller, Depends(current_caller)]):
     _succeeded(request, caller, job_id)
     path = request.app.state.storage.resolve_result_file(job_id, "result.json")
@@ -298,7 +368,7 @@ def get_file(request: Request, job_id: JobId, path: str, caller: Annotated[Calle
 
 @router.get("/{job_id}/archive", summary="The result folder as a zip", response_class=Response,
             responses={200: {"content": {"application/zip": {"schema": {"type": "string", "format": "binary"}}}},
-                       **_problems(401, 404, 409, 422)})
+                       **_problems(400, 401, 404, 409, 416, 422)})
 def get_archive(request: Request, job_id: JobId, caller: Annotated[Caller, Depends(current_caller)]):
     _succeeded(request, caller, job_id)
     path = request.app.state.storage.archive(job_id)
