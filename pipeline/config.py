@@ -60,15 +60,32 @@ class DetectionConfig(_Strict):
         "so that 5-10 cm moves are seen).")
     max_difference: float = Field(
         3.0, gt=0, description="Differences above this (m) are clipped into the last histogram bin.")
-    surface_tolerance: float = Field(
-        0.04, ge=0, description="A back-projected changed point closer than this (m) to the other scan's "
-        "surface is dropped: it is explained without change (misalignment, grazing angles). Ours.")
+    surface_tolerance: float | Literal["auto"] = Field(
+        "auto", description="A changed pixel is kept only when the scan point it shows (the nearest point "
+        "of the nearer scan to the back-projected pixel) lies farther than this (m) from the other scan; "
+        "nearer, the other scan explains it without change (misalignment, grazing angles, sampling). "
+        "'auto' = tolerance_factor x the median distance of one scan's points to the other's nearest "
+        "point (spacing, noise and residual misalignment together), within [tolerance_min, "
+        "tolerance_max]. Ours; a float fixes it.")
+    tolerance_factor: float = Field(
+        2.5, gt=0, description="With surface_tolerance='auto': the multiple of the median point-to-scan "
+        "distance (on a no-change real ScanNet pair the 99.5th percentile is 2.3 x the median).")
+    tolerance_min: float = Field(0.01, ge=0, description="With 'auto': the smallest tolerance (m).")
+    tolerance_max: float = Field(0.08, gt=0, description="With 'auto': the largest tolerance (m).")
+    tolerance_per_range2: float = Field(
+        0.0025, ge=0, description="Range term (1/m): the tolerance grows by this x depth^2 (m) of the "
+        "view that sees the point; two real RGB-D visits disagree by about 1 cm at 2 m, 2 cm at 3 m, "
+        "5 cm at 4-5 m.")
+    min_cluster_points: int = Field(
+        10, ge=1, description="Changed points in a cluster (26-connected on a 10 cm grid) of fewer points "
+        "are speckle (sampling, grazing pixels) and not changed: on real scans such 1-3 point specks "
+        "are scattered over the room, and each one widens step 2's matching region. Ours.")
     splat_radius_factor: float = Field(
         0.75, gt=0, description="Point-cloud splat radius = factor x point spacing (m).")
     dedup_voxel: float = Field(0.01, gt=0, description="Voxel (m) on which detections of all views are merged.")
     assign_radius: float | None = Field(
-        None, description="A scan point within this (m) of a detection is initially changed; "
-        "None = 1.5 x sample_spacing.")
+        None, description="A scan point within this (m) of a kept detection that is itself farther than "
+        "the tolerance from the other scan is initially changed too; None = 1.5 x the scan's spacing.")
 
 
 class SupervoxelConfig(_Strict):

@@ -12,12 +12,18 @@ the reference is nearer the point lies on the reference's surface (something sto
 that is gone or moved: the *reference side*), else on the rescan's (the *rescan side*).
 Both sides are kept, so removed objects and the old places of moved ones are found.
 
-Tolerance to misalignment: a back-projected point closer than ``surface_tolerance`` to
-the other scan's surface is dropped. At grazing angles a centimetre of misalignment makes
-a large depth difference, but the point still lies on the other scan's surface.
+Tolerance to misalignment and sampling: a changed pixel is snapped to the scan point it
+shows (the nearest point of the nearer scan), and that point is kept only when the other
+scan has no point within the tolerance of it. The tolerance is measured on the pair
+(``surface_tolerance='auto'``: a multiple of the median point-to-scan distance, which holds
+the two samplings' spacing, the noise and the residual misalignment) and grows with the
+square of the viewing range (real depth errors do). Testing the back-projected pixel
+centre instead flags 12-20 % of an unchanged real room: on splatted point clouds it lies
+1.6-2.5 cm off the surface.
 
-The detections of all views are merged on a ``dedup_voxel`` grid; scan points within
-``assign_radius`` of a detection of their side are *initially changed*.
+The detections of all views are merged on a ``dedup_voxel`` grid; the kept scan points, and
+their neighbours within ``assign_radius`` that are as far from the other scan, are
+*initially changed*.
 """
 
 from __future__ import annotations
@@ -44,6 +50,8 @@ class InitialDetections:
     threshold : the depth-difference threshold used (m).
     valid_pixels, changed_pixels : counts over all views.
     coverage : share of the reference's points seen by at least one view (on a 20k-point sample).
+    tolerance : the point-to-scan distance (m) under which a point is explained without change
+        (before the range term; see :func:`surface_gap_tolerance`).
     """
 
     reference_points: np.ndarray
@@ -54,6 +62,7 @@ class InitialDetections:
     valid_pixels: int
     changed_pixels: int
     coverage: float
+    tolerance: float = 0.0
 
 
 def render_depths(scan: Scan, cameras: list[Camera], splat_radius: float,
@@ -79,15 +88,17 @@ def difference_threshold(diffs: np.ndarray, config: DetectionConfig) -> float:
 
 
 def dedup(points: np.ndarray, voxel: float) -> np.ndarray:
-    """One point (the mean) per occupied voxel of size ``voxel`` (m)."""
+    """One row (the mean) per occupied voxel of size ``voxel`` (m) of (N, 3 + C) rows: xyz and
+    C more columns (averaged too)."""
     if len(points) == 0:
-        return points.reshape(0, 3)
-    key = np.floor(points / voxel).astype(np.int64)
+        return points.reshape(0, points.shape[1] if points.ndim == 2 else 3)
+    key = np.floor(points[:, :3] / voxel).astype(np.int64)
     key -= key.min(axis=0)
     span = key.max(axis=0) + 1
     flat = (key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2]
     _, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
-    out = np.stack([np.bincount(inv, weights=points[:, i], minlength=len(counts)) for i in range(3)], axis=1)
+    out = np.stack([np.bincount(inv, weights=points[:, i], minlength=len(counts))
+                    for i in range(points.shape[1])], axis=1)
     return out / counts[:, None]
 
 
@@ -128,41 +139,111 @@ def detect_initial_changes(reference: Scan, rescan: Scan, cameras: list[Camera],
     pooled = np.concatenate(diffs) if diffs else np.zeros(0)
     threshold = difference_threshold(pooled, config)
 
-    ref_pts, res_pts, changed_px = [], [], 0
+    ref_det, res_det, changed_px = [], [], 0
     for a, b, cam in zip(d_s, d_r, cameras):
         valid = np.isfinite(a) & np.isfinite(b)
         diff = np.where(valid, a, 0.0) - np.where(valid, b, 0.0)
         changed = valid & (np.abs(diff) > threshold)
         changed_px += int(changed.sum())
-        ref_nearer = changed & (a < b)
-        res_nearer = changed & (b < a)
-        if ref_nearer.any():
-            ref_pts.append(backproject(a, cam, ref_nearer))
-        if res_nearer.any():
-            res_pts.append(backproject(b, cam, res_nearer))
+        for depth, nearer, out in ((a, changed & (a < b), ref_det), (b, changed & (b < a), res_det)):
+            if nearer.any():   # the back-projected pixel and its depth (for the range term)
+                out.append(np.c_[backproject(depth, cam, nearer), depth[nearer]])
     if progress:
         progress(0.9)
-    ref_pts = dedup(np.concatenate(ref_pts), config.dedup_voxel) if ref_pts else np.zeros((0, 3))
-    res_pts = dedup(np.concatenate(res_pts), config.dedup_voxel) if res_pts else np.zeros((0, 3))
     ref_tree, res_tree = cKDTree(reference.points), cKDTree(rescan.points)
-    if config.surface_tolerance > 0:
-        if len(ref_pts):
-            ref_pts = ref_pts[res_tree.query(ref_pts)[0] > config.surface_tolerance]
-        if len(res_pts):
-            res_pts = res_pts[ref_tree.query(res_pts)[0] > config.surface_tolerance]
-    radius = config.assign_radius or 1.5 * max(reference.spacing, rescan.spacing)
-    ref_changed = _near(reference.points, ref_pts, radius)
-    res_changed = _near(rescan.points, res_pts, radius)
+    tolerance = surface_gap_tolerance(reference.points, rescan.points, ref_tree, res_tree, config)
+    ref_changed = changed_scan_points(reference, ref_tree, res_tree, ref_det, tolerance, config)
+    res_changed = changed_scan_points(rescan, res_tree, ref_tree, res_det, tolerance, config)
     sample = reference.points[np.random.default_rng(0).permutation(len(reference.points))[:20000]]
     coverage = float(seen_mask(sample, d_s, cameras, 3 * reference.spacing + 0.01).mean())
     if progress:
         progress(1.0)
-    return InitialDetections(ref_pts, res_pts, ref_changed, res_changed, threshold,
-                             int(pooled.size), changed_px, coverage)
+    return InitialDetections(reference.points[ref_changed], rescan.points[res_changed], ref_changed, res_changed,
+                             threshold, int(pooled.size), changed_px, coverage, tolerance)
 
 
-def _near(points: np.ndarray, targets: np.ndarray, radius: float) -> np.ndarray:
-    if len(targets) == 0:
-        return np.zeros(len(points), dtype=bool)
-    d, _ = cKDTree(targets).query(points, distance_upper_bound=radius)
-    return np.isfinite(d)
+GAP_SAMPLE = 20000   # points per side on which the point-to-scan distances are measured
+GAP_CAP = 0.25       # m: farther points are changed or unseen by the other scan, not its noise
+
+
+def surface_gap_tolerance(points_a: np.ndarray, points_b: np.ndarray, tree_a: cKDTree, tree_b: cKDTree,
+                          config: DetectionConfig) -> float:
+    """The distance (m) within which an unchanged point of one scan lies from the other scan.
+
+    With ``surface_tolerance`` a number, that number. With ``'auto'``: ``tolerance_factor`` x the
+    median distance from a point of either scan to its nearest point in the other (a seeded
+    sample of ``GAP_SAMPLE`` points per side, distances over ``GAP_CAP`` left out), clipped to
+    [``tolerance_min``, ``tolerance_max``]. The median measures what an unchanged surface looks
+    like between these two scans: the two samplings' spacing, the sensor noise and the residual
+    misalignment together; changes are a minority and barely move it.
+    points_a (N, 3), points_b (M, 3) m with their cKDTrees.
+    """
+    if config.surface_tolerance != "auto":
+        return float(config.surface_tolerance)
+    rng = np.random.default_rng(0)
+    gaps = []
+    for pts, other in ((points_a, tree_b), (points_b, tree_a)):
+        sample = pts[rng.permutation(len(pts))[:GAP_SAMPLE]]
+        d, _ = other.query(sample, distance_upper_bound=GAP_CAP)
+        gaps.append(d[np.isfinite(d)])
+    gaps = np.concatenate(gaps)
+    if gaps.size == 0:
+        return float(config.tolerance_max)
+    return float(np.clip(config.tolerance_factor * np.median(gaps), config.tolerance_min, config.tolerance_max))
+
+
+def changed_scan_points(scan: Scan, own_tree: cKDTree, other_tree: cKDTree, detections: list[np.ndarray],
+                        tolerance: float, config: DetectionConfig) -> np.ndarray:
+    """(N,) bool: the scan's points that step 1 finds changed.
+
+    ``detections``: per view, (K, 4) back-projected changed pixels of this side (x, y, z in m, and
+    the pixel's depth in m). A splatted pixel's centre lies off the surface (1.6-2.5 cm on real
+    point clouds), so each detection is snapped to the scan point it shows (the nearest one,
+    within 2 spacings + 1 cm); that point is changed when the other scan has no point within
+    ``tolerance + tolerance_per_range2 x depth^2`` of it (the smallest depth of the views that
+    flag it). Points within ``assign_radius`` (default 1.5 spacings) of a changed point that are
+    themselves that far from the other scan are changed too (a point no view shows directly).
+    Clusters of fewer than ``min_cluster_points`` kept points are dropped first (:func:`drop_specks`).
+    """
+    n = len(scan.points)
+    if not detections:
+        return np.zeros(n, dtype=bool)
+    det = dedup(np.concatenate(detections), config.dedup_voxel)
+    snap, j = own_tree.query(det[:, :3], distance_upper_bound=2 * scan.spacing + 0.01)
+    ok = np.isfinite(snap)
+    depth = np.full(n, np.inf)
+    np.minimum.at(depth, j[ok], det[ok, 3])
+    shown = np.flatnonzero(np.isfinite(depth))
+    allowed = np.full(n, np.inf)
+    allowed[shown] = tolerance + config.tolerance_per_range2 * depth[shown] ** 2
+    gap, _ = other_tree.query(scan.points[shown])
+    changed = np.zeros(n, dtype=bool)
+    changed[shown[gap > allowed[shown]]] = True
+    changed = drop_specks(scan.points, changed, config.min_cluster_points)
+    if not changed.any():
+        return changed
+    seeds = np.flatnonzero(changed)
+    radius = config.assign_radius or 1.5 * scan.spacing
+    d, k = cKDTree(scan.points[seeds]).query(scan.points, distance_upper_bound=radius)
+    near = np.flatnonzero(np.isfinite(d) & ~changed)
+    if len(near):
+        gap, _ = other_tree.query(scan.points[near])
+        changed[near[gap > allowed[seeds[k[near]]]]] = True
+    return changed
+
+
+SPECK_VOXEL = 0.1   # m: the grid on which changed points are clustered to find specks
+
+
+def drop_specks(points: np.ndarray, changed: np.ndarray, min_points: int) -> np.ndarray:
+    """(N,) bool ``changed`` without the clusters of fewer than ``min_points`` changed points
+    (26-connected components of the changed points on a ``SPECK_VOXEL`` grid). points (N, 3) m."""
+    idx = np.flatnonzero(changed)
+    if min_points <= 1 or not len(idx):
+        return changed
+    from .objects import voxel_components
+    comp = voxel_components(points[idx], SPECK_VOXEL)
+    sizes = np.bincount(comp)
+    out = np.zeros_like(changed)
+    out[idx[sizes[comp] >= min_points]] = True
+    return out

@@ -375,6 +375,7 @@ def run_methods(reference: str | Path | Scan, rescan: str | Path | Scan, methods
                   "rescan": {"kind": res.kind, "points": res.num_points},
                   "views": len(run.cameras), "poses": run.pose_source, "coverage": round(initial.coverage, 4),
                   "threshold_m": round(initial.threshold, 4),
+                  "surface_tolerance_m": round(initial.tolerance, 4),
                   "initial_points": {"reference": int(len(initial.reference_points)),
                                      "rescan": int(len(initial.rescan_points))},
                   **match_stats}
