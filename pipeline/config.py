@@ -145,6 +145,13 @@ class RegistrationConfig(_Strict):
     inlier_distance: float = Field(
         0.08, gt=0, description="RANSAC inlier distance (m). Released code: 0.5, which lets one model absorb all.")
     ransac_iterations: int = Field(2000, ge=1, description="Hypotheses per RANSAC round.")
+    furniture_motions: bool = Field(
+        True, description="Only motions that furniture makes are hypotheses: turned about the vertical by "
+        "at most max_tilt_deg off it, lifted by at most max_lift (z up). Ours.")
+    max_tilt_deg: float = Field(10.0, ge=0, le=180, description="With furniture_motions: largest tilt (deg) of "
+                                "the vertical.")
+    max_lift: float = Field(0.2, ge=0, description="With furniture_motions: largest vertical shift (m) of the "
+                            "moved points.")
     min_inliers: int = Field(15, ge=3, description="A round whose best model has fewer inliers ends the loop.")
     max_rounds: int = Field(15, ge=1, description="At most this many RANSAC rounds (ours: bounds the time; "
                             "rounds after the top-k rarely matter).")

@@ -11,6 +11,9 @@
    (residual below ``inlier_distance``), repeat. The loop stops when fewer than 3 matches
    remain, when the best model of a round has fewer than ``min_inliers`` inliers, or after
    ``max_rounds`` rounds: it always ends.
+   With ``furniture_motions`` (default), a hypothesis that tilts the vertical or lifts its
+   points is ruled out before it is scored (:func:`plausible_motions`): furniture stays on
+   the floor, and on real scans such models are chance fits.
 4. The ``top_k`` transforms with most inliers are kept.
 
 A descriptor that is not rotation invariant (the DGCNN) describes the rescan several times,
@@ -125,8 +128,23 @@ def _triples(k: int, m: int, rng: np.random.Generator, neighbours: np.ndarray | 
     return out
 
 
+def plausible_motions(ts: np.ndarray, centres: np.ndarray, max_tilt_deg: float, max_lift: float) -> np.ndarray:
+    """(m,) bool: which of the transforms ts (m, 4, 4) move furniture as furniture moves.
+
+    A piece of furniture stands on the floor before and after: its motion turns it about the
+    vertical (z up) and keeps its height. A transform whose rotation tilts the vertical by more
+    than ``max_tilt_deg`` degrees, or that lifts ``centres`` (m, 3) (the points it moves, e.g.
+    a RANSAC sample's centroid) by more than ``max_lift`` m up or down, is implausible: on real
+    scans such models come from chance matches (a seat onto a table top, a wall onto a door).
+    """
+    tilt = np.degrees(np.arccos(np.clip(ts[:, 2, 2], -1.0, 1.0)))
+    lift = np.einsum("mj,mj->m", ts[:, 2, :3], centres) + ts[:, 2, 3] - centres[:, 2]
+    return (tilt <= max_tilt_deg) & (np.abs(lift) <= max_lift)
+
+
 def ransac_rigid(src: np.ndarray, dst: np.ndarray, inlier_distance: float, iterations: int,
-                 rng: np.random.Generator, batch: int = 500, preview: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+                 rng: np.random.Generator, batch: int = 500, preview: int = 1024,
+                 prior=None) -> tuple[np.ndarray, np.ndarray]:
     """One RANSAC fit over correspondences src[i] <-> dst[i] ((K, 3) each, K >= 3).
 
     Hypotheses come from 3-point Kabsch fits, ``batch`` at a time, half of them from
@@ -134,7 +152,10 @@ def ransac_rigid(src: np.ndarray, dst: np.ndarray, inlier_distance: float, itera
     ``preview`` correspondences, each batch is first scored on a fixed random subset of
     ``preview`` of them and only its best 3 are scored on all. At most ``iterations``
     hypotheses, fewer once the best inlier ratio w makes log(0.001) / log(1 - w^3) samples
-    enough. Returns the 4x4 transform refitted on its inliers and the (K,) inlier mask.
+    enough. ``prior(ts, centres) -> (m,) bool`` (optional, e.g. :func:`plausible_motions`) rules
+    hypotheses out before they are scored (``centres``: their samples' source centroids).
+    Returns the 4x4 transform refitted on its inliers and the (K,) inlier mask (all False
+    when no hypothesis passes the prior).
     """
     k = len(src)
     best_count, best_t = -1, np.eye(4)
@@ -150,6 +171,10 @@ def ransac_rigid(src: np.ndarray, dst: np.ndarray, inlier_distance: float, itera
         done += m
         samples = _triples(k, m, rng, neighbours)
         ts = kabsch(src[samples], dst[samples])                     # (m, 4, 4)
+        if prior is not None:
+            ts = ts[prior(ts, src[samples].mean(axis=1))]
+            if not len(ts):
+                continue
         if sub is not None:
             top = np.argsort(_count_inliers(ts, src32[sub], dst32[sub], d2))[-3:]
             ts = ts[top]
@@ -163,18 +188,22 @@ def ransac_rigid(src: np.ndarray, dst: np.ndarray, inlier_distance: float, itera
                 needed = 0
             elif w > 0:
                 needed = int(np.ceil(np.log(1e-3) / np.log1p(-w ** 3)))
+    if best_count < 0:
+        return best_t, np.zeros(k, dtype=bool)
     inl = np.linalg.norm(transform_points(best_t, src) - dst, axis=1) < inlier_distance
     if inl.sum() >= 3:
         refit = kabsch(src[inl], dst[inl])
         inl2 = np.linalg.norm(transform_points(refit, src) - dst, axis=1) < inlier_distance
-        if inl2.sum() >= inl.sum():
+        ok = prior is None or bool(prior(refit[None], src[inl].mean(axis=0)[None])[0])
+        if ok and inl2.sum() >= inl.sum():
             best_t, inl = refit, inl2
     return best_t, inl
 
 
-def iterative_ransac(src: np.ndarray, dst: np.ndarray,
-                     config: RegistrationConfig | None = None) -> list[RigidTransform]:
-    """Dominant transforms of correspondences src[i] -> dst[i], most inliers first, top-k."""
+def iterative_ransac(src: np.ndarray, dst: np.ndarray, config: RegistrationConfig | None = None,
+                     prior=None) -> list[RigidTransform]:
+    """Dominant transforms of correspondences src[i] -> dst[i], most inliers first, top-k
+    (``prior``: see :func:`ransac_rigid`)."""
     config = config or RegistrationConfig()
     rng = np.random.default_rng(config.seed)
     remaining = np.arange(len(src))
@@ -183,7 +212,7 @@ def iterative_ransac(src: np.ndarray, dst: np.ndarray,
         if len(remaining) < 3:
             break
         t, inl = ransac_rigid(src[remaining], dst[remaining], config.inlier_distance,
-                              config.ransac_iterations, rng)
+                              config.ransac_iterations, rng, prior=prior)
         if inl.sum() < config.min_inliers:
             break
         found.append(RigidTransform(t, int(inl.sum()), remaining[inl]))
@@ -210,6 +239,8 @@ def dominant_transforms(points_a: np.ndarray, desc_a: np.ndarray, points_b: np.n
     view is matched on its own, its static filter compares points_a with the moved points_b
     (a match whose ends coincide in that view is background seen through the view's own
     motion), and the union of the surviving pairs enters the RANSAC on the unmoved points.
+    With ``furniture_motions``, only motions that turn about the vertical and keep the height
+    are hypotheses (:func:`plausible_motions`).
     """
     config = config or RegistrationConfig()
     rng = np.random.default_rng(config.seed)
@@ -227,7 +258,11 @@ def dominant_transforms(points_a: np.ndarray, desc_a: np.ndarray, points_b: np.n
         kept.append(static_filter(points_a, transform_points(view, points_b), pairs, config.static_distance))
     pairs = np.unique(np.concatenate(kept), axis=0) if len(kept) > 1 else kept[0]
     every = config.model_copy(update={"top_k": config.max_rounds}) if config.refine else config
-    transforms = iterative_ransac(points_a[pairs[:, 0]], points_b[pairs[:, 1]], every) if len(pairs) else []
+    prior = None
+    if config.furniture_motions:
+        def prior(ts, centres):
+            return plausible_motions(ts, centres, config.max_tilt_deg, config.max_lift)
+    transforms = iterative_ransac(points_a[pairs[:, 0]], points_b[pairs[:, 1]], every, prior) if len(pairs) else []
     transforms = [replace(t, inlier_index=pairs[t.inlier_index]) for t in transforms]
     if config.refine and transforms:
         transforms = refine_transforms(points_a, points_b, transforms, points_a, points_b,

@@ -10,7 +10,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from pipeline.config import RegistrationConfig
-from pipeline.registration import (dominant_transforms, iterative_ransac, kabsch, match_descriptors,
+from pipeline.registration import (dominant_transforms, iterative_ransac, kabsch, match_descriptors, plausible_motions,
                                    ransac_rigid, static_filter)
 
 
@@ -181,12 +181,14 @@ def test_static_filter_drops_short_matches():
 
 
 def test_dominant_transforms_end_to_end():
-    # a static room (identical descriptors and points) and one object moved by T
+    # a static room (identical descriptors and points) and one object moved by T (a turn
+    # about the vertical and a shift along the floor, as furniture moves)
     rng = np.random.default_rng(8)
     room = rng.uniform(0, 4, size=(500, 3))
     obj = rng.uniform(0, 0.6, size=(150, 3)) + [1, 1, 0]
-    t = _rigid(rng, angle_deg=25.0, shift=0.0)
-    t[:3, 3] += [1.2, 0.3, 0.0]
+    t = np.eye(4)
+    t[:3, :3] = Rotation.from_euler("z", 25, degrees=True).as_matrix()
+    t[:3, 3] = [1.2, 0.3, 0.0]
     pa = np.concatenate([room, obj])
     pb = np.concatenate([room + rng.normal(0, 0.002, room.shape), _apply(t, obj)])
     desc = rng.normal(size=(len(pa), 16))
@@ -197,6 +199,41 @@ def test_dominant_transforms_end_to_end():
     assert len(transforms) >= 1
     rot, trans = _errors(transforms[0].matrix, t)
     assert rot < 1.0 and trans < 0.01 and transforms[0].inliers == 150
+
+
+def test_plausible_motions_rule_out_tilts_and_lifts():
+    centre = np.array([[1.0, 2.0, 0.5]])
+    turn = np.eye(4)
+    turn[:3, :3] = Rotation.from_euler("z", 120, degrees=True).as_matrix()
+    turn[:3, 3] = [0.7, -0.2, 0.0]
+    tilt = turn.copy()
+    tilt[:3, :3] = Rotation.from_euler("x", 30, degrees=True).as_matrix() @ turn[:3, :3]
+    lift = turn.copy()
+    lift[2, 3] = 0.5
+    ok = plausible_motions(np.stack([turn, tilt, lift]), np.repeat(centre, 3, axis=0), 10.0, 0.2)
+    assert ok.tolist() == [True, False, False]
+
+
+def test_furniture_prior_drops_a_tilted_chance_motion():
+    # two sets of matches: a large one moved by a tilted motion (chance fits on real scans look
+    # like this), a smaller one moved as furniture moves; the prior keeps only the second
+    rng = np.random.default_rng(12)
+    a1, a2 = rng.uniform(0, 1, size=(120, 3)), rng.uniform(2, 3, size=(60, 3))
+    tilted = np.eye(4)
+    tilted[:3, :3] = Rotation.from_euler("xz", [40, 10], degrees=True).as_matrix()
+    tilted[:3, 3] = [0.5, 0.5, 0.8]
+    flat = np.eye(4)
+    flat[:3, :3] = Rotation.from_euler("z", 70, degrees=True).as_matrix()
+    flat[:3, 3] = [1.0, -0.5, 0.0]
+    pa = np.concatenate([a1, a2])
+    pb = np.concatenate([_apply(tilted, a1), _apply(flat, a2)])
+    desc = rng.normal(size=(len(pa), 16))
+    cfg = RegistrationConfig(inlier_distance=0.03, refine=False)
+    with_prior, _ = dominant_transforms(pa, desc, pb, desc, cfg)
+    without, _ = dominant_transforms(pa, desc, pb, desc, cfg.model_copy(update={"furniture_motions": False}))
+    assert [t.inliers for t in without[:2]] == [120, 60]
+    assert [t.inliers for t in with_prior] == [60]
+    assert _errors(with_prior[0].matrix, flat)[1] < 0.01
 
 
 def test_turned_views_match_a_turned_object():
