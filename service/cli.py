@@ -8,6 +8,8 @@ the pipeline's heavy dependencies.
 from __future__ import annotations
 
 import argparse
+import os
+import shutil
 import sys
 
 
@@ -23,9 +25,20 @@ def _serve(argv: list[str]) -> int:
     from service.db import migrate
     from service.settings import get_settings
 
-    migrate(get_settings().db_url)  # once, before any worker process starts
-    uvicorn.run("service.app:create_app", factory=True, host=args.host, port=args.port, workers=args.workers,
-                log_level=args.log_level, proxy_headers=True, access_log=False, log_config=None)
+    settings = get_settings()
+    migrate(settings.db_url)  # once, before any worker process starts
+    if args.workers > 1 and not os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
+        # counters of all worker processes summed at every scrape (prometheus_client multiprocess mode)
+        mp = (settings.data_dir / f".metrics-{os.getpid()}").resolve()
+        shutil.rmtree(mp, ignore_errors=True)
+        mp.mkdir(parents=True)
+        os.environ["PROMETHEUS_MULTIPROC_DIR"] = str(mp)
+    try:
+        uvicorn.run("service.app:create_app", factory=True, host=args.host, port=args.port, workers=args.workers,
+                    log_level=args.log_level, proxy_headers=True, access_log=False, log_config=None)
+    finally:
+        if args.workers > 1 and os.environ.get("PROMETHEUS_MULTIPROC_DIR", "").endswith(f".metrics-{os.getpid()}"):
+            shutil.rmtree(os.environ["PROMETHEUS_MULTIPROC_DIR"], ignore_errors=True)
     return 0
 
 

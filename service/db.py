@@ -78,6 +78,8 @@ class Job(Base):
     updated_at: Mapped[datetime] = mapped_column(TZ, default=utcnow)
     started_at: Mapped[datetime | None] = mapped_column(TZ, nullable=True)
     attempt_started_at: Mapped[datetime | None] = mapped_column(TZ, nullable=True)
+    heartbeat_at: Mapped[datetime | None] = mapped_column(TZ, nullable=True)  # the running attempt's worker
+    enqueued_at: Mapped[datetime | None] = mapped_column(TZ, nullable=True)   # last re-enqueue by the reconciler
     finished_at: Mapped[datetime | None] = mapped_column(TZ, nullable=True)
     stage: Mapped[str | None] = mapped_column(String(32), nullable=True)
     fraction: Mapped[float] = mapped_column(Float, default=0.0)

@@ -109,13 +109,31 @@ class Claim:
     EXHAUSTED = "exhausted"
 
 
-def claim(db_url: str, job_id: str, max_attempts: int, worker: str) -> tuple[str, Job | None]:
-    """Start an attempt of the job: queued/running -> running, attempts + 1."""
+def last_sign_of_life(job: Job) -> datetime | None:
+    return job.heartbeat_at or job.attempt_started_at
+
+
+def is_orphaned(job: Job, heartbeat_timeout_s: float) -> bool:
+    """A running job whose worker has not written a heartbeat for heartbeat_timeout_s: it is gone."""
+    seen = last_sign_of_life(job)
+    return job.status == RUNNING and (seen is None or utcnow() - seen > timedelta(seconds=heartbeat_timeout_s))
+
+
+def claim(db_url: str, job_id: str, max_attempts: int, worker: str, heartbeat_timeout_s: float = 60.0,
+          worker_gone=None) -> tuple[str, Job | None]:
+    """Start an attempt of the job: queued/running -> running, attempts + 1.
+
+    A message for a job that is running elsewhere with a fresh heartbeat is a duplicate (the
+    reconciler and the broker may both hand a job out again): skipped. A running job is taken
+    over only when its heartbeat is stale or ``worker_gone(job.worker)`` says its process died."""
     with session_scope(db_url) as s:
         job = s.get(Job, job_id)
         if job is None or job.status in FINAL_STATES:
             return Claim.SKIP, job
-        status, attempts = job.status, job.attempts
+        status, attempts, seen = job.status, job.attempts, last_sign_of_life(job)
+    if status == RUNNING and not is_orphaned(job, heartbeat_timeout_s) and not (
+            worker_gone is not None and job.worker and worker_gone(job.worker)):
+        return Claim.SKIP, job
     now = utcnow()
     if job.cancel_requested:
         _update(db_url, job_id, Job.status.in_((QUEUED, RUNNING)), status=CANCELLED, finished_at=now)
@@ -126,12 +144,19 @@ def claim(db_url: str, job_id: str, max_attempts: int, worker: str) -> tuple[str
                f"(killed, out of memory or past the time limit); giving up after {max_attempts}."))
         return Claim.EXHAUSTED, get(db_url, job_id)
     ok = _update(db_url, job_id, and_(Job.status == status, Job.attempts == attempts),
-                 status=RUNNING, attempts=attempts + 1, attempt_started_at=now, worker=worker,
+                 status=RUNNING, attempts=attempts + 1, attempt_started_at=now, heartbeat_at=now, worker=worker,
                  started_at=func.coalesce(Job.started_at, now), stage=None, fraction=0.0, stage_timings={},
                  error_code=None, error_message=None, summary=None)
     if not ok:  # someone else moved it meanwhile
         return Claim.SKIP, get(db_url, job_id)
     return Claim.RUN, get(db_url, job_id)
+
+
+def heartbeat(db_url: str, job_id: str, attempt: int) -> bool:
+    """The running attempt is alive; False when the job is no longer this attempt's (cancelled, taken over)."""
+    now = utcnow()
+    return _update(db_url, job_id, and_(Job.status == RUNNING, Job.attempts == attempt), heartbeat_at=now,
+                   updated_at=now)
 
 
 def progress(db_url: str, job_id: str, stage: str, fraction: float, timings: dict) -> bool:
@@ -144,7 +169,8 @@ def progress(db_url: str, job_id: str, stage: str, fraction: float, timings: dic
 
 
 def finish(db_url: str, job_id: str, status: str, error: tuple[str, str] | None = None, summary: dict | None = None,
-           timings: dict | None = None) -> bool:
+           timings: dict | None = None, attempt: int | None = None) -> bool:
+    """Final state; with ``attempt``, only if the job is still that attempt's (a superseded one changes nothing)."""
     values = dict(status=status, finished_at=utcnow())
     if error:
         values.update(error_code=error[0], error_message=error[1][:4000])
@@ -154,17 +180,56 @@ def finish(db_url: str, job_id: str, status: str, error: tuple[str, str] | None 
         values.update(fraction=1.0)
     if timings is not None:
         values.update(stage_timings=timings)
-    return _update(db_url, job_id, Job.status.in_((QUEUED, RUNNING)), **values)
+    where = Job.status.in_((QUEUED, RUNNING))
+    if attempt is not None:
+        where = and_(where, Job.attempts == attempt)
+    return _update(db_url, job_id, where, **values)
 
 
 def stale_running(db_url: str, older_than_s: float) -> list[Job]:
+    """Running jobs without a heartbeat (or, before the first one, a start) for older_than_s."""
     cutoff = utcnow() - timedelta(seconds=older_than_s)
     with session_scope(db_url) as s:
-        return list(s.scalars(select(Job).where(Job.status == RUNNING, Job.attempt_started_at < cutoff)).all())
+        return list(s.scalars(select(Job).where(
+            Job.status == RUNNING, func.coalesce(Job.heartbeat_at, Job.attempt_started_at) < cutoff)).all())
 
 
 def requeue(db_url: str, job: Job) -> bool:
-    return _update(db_url, job.id, and_(Job.status == RUNNING, Job.attempts == job.attempts), status=QUEUED)
+    """running -> queued for a job whose worker is gone (if nobody moved it meanwhile)."""
+    return _update(db_url, job.id, and_(Job.status == RUNNING, Job.attempts == job.attempts), status=QUEUED,
+                   enqueued_at=utcnow(), stage=None)
+
+
+def cancel_orphan(db_url: str, job_id: str, older_than_s: float) -> bool:
+    """Cancel a running job at once when its worker is gone (no heartbeat for older_than_s)."""
+    cutoff = utcnow() - timedelta(seconds=older_than_s)
+    return _update(db_url, job_id, and_(Job.status == RUNNING,
+                                        func.coalesce(Job.heartbeat_at, Job.attempt_started_at) < cutoff),
+                   status=CANCELLED, cancel_requested=True, finished_at=utcnow())
+
+
+def queued_since(db_url: str, older_than_s: float, limit: int = 1000) -> list[Job]:
+    """Queued jobs last sent to the broker (or made) more than older_than_s ago."""
+    cutoff = utcnow() - timedelta(seconds=older_than_s)
+    with session_scope(db_url) as s:
+        return list(s.scalars(select(Job).where(
+            Job.status == QUEUED, func.coalesce(Job.enqueued_at, Job.created_at) < cutoff)
+            .order_by(Job.created_at).limit(limit)).all())
+
+
+def mark_resent(db_url: str, job: Job, older_than_s: float) -> bool:
+    """Claim the right to send a queued job again (one reconciler wins)."""
+    cutoff = utcnow() - timedelta(seconds=older_than_s)
+    return _update(db_url, job.id, and_(Job.status == QUEUED,
+                                        func.coalesce(Job.enqueued_at, Job.created_at) < cutoff),
+                   enqueued_at=utcnow())
+
+
+def count_orphaned(db_url: str, older_than_s: float) -> int:
+    cutoff = utcnow() - timedelta(seconds=older_than_s)
+    with session_scope(db_url) as s:
+        return s.scalar(select(func.count()).select_from(Job).where(
+            Job.status == RUNNING, func.coalesce(Job.heartbeat_at, Job.attempt_started_at) < cutoff)) or 0
 
 
 def expired_finished(db_url: str, older_than_s: float) -> list[Job]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import time
 
 from prometheus_client import CollectorRegistry, Counter, Histogram
@@ -32,6 +33,13 @@ class _StateCollector:
         except Exception:  # metrics must not fail the scrape
             log.warning("metrics: database unavailable")
         yield jobs
+        orphaned = GaugeMetricFamily("ocm_jobs_orphaned", "Running jobs whose worker has sent no heartbeat for "
+                                     "OCM_HEARTBEAT_TIMEOUT_S (the reconciler queues them again).")
+        try:
+            orphaned.add_metric([], orphaned_gauge_value(self.settings))
+        except Exception:
+            log.warning("metrics: database unavailable")
+        yield orphaned
         depth = GaugeMetricFamily("ocm_queue_depth", "Messages waiting in the broker queue.")
         try:
             n = broker_ping(self.settings.broker_url, self.settings.queue)
@@ -42,16 +50,31 @@ class _StateCollector:
         yield depth
 
 
+def orphaned_gauge_value(settings) -> int:
+    from service import jobstore
+
+    return jobstore.count_orphaned(settings.db_url, settings.heartbeat_timeout_s)
+
+
 class Metrics:
+    """Per-process counters; with PROMETHEUS_MULTIPROC_DIR set (``ocm serve --workers N`` sets it)
+    they are written to files there and every scrape sums all processes."""
+
     def __init__(self, settings):
         self.registry = CollectorRegistry()
+        self.scrape_registry = self.registry
+        if os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
+            from prometheus_client import multiprocess
+
+            self.scrape_registry = CollectorRegistry()
+            multiprocess.MultiProcessCollector(self.scrape_registry)
         self.requests = Counter("ocm_http_requests_total", "HTTP requests.", ["method", "route", "status"],
                                 registry=self.registry)
         self.latency = Histogram("ocm_http_request_duration_seconds", "HTTP request latency.", ["method", "route"],
                                  registry=self.registry)
         self.submitted = Counter("ocm_jobs_submitted_total", "Jobs accepted.", registry=self.registry)
         self.upload_bytes = Counter("ocm_upload_bytes_total", "Bytes of accepted uploads.", registry=self.registry)
-        self.registry.register(_StateCollector(settings))
+        self.scrape_registry.register(_StateCollector(settings))
 
 
 class MetricsMiddleware(BaseHTTPMiddleware):

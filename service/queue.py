@@ -46,3 +46,51 @@ def _redis(url: str):
     import redis
 
     return redis.Redis.from_url(url, socket_timeout=2, socket_connect_timeout=2)
+
+
+def _job_id_of(raw: bytes | str) -> str | None:
+    """The job id a Celery message (kombu's Redis JSON envelope) carries, if it is a run_job message."""
+    import base64
+    import json
+
+    try:
+        msg = json.loads(raw)
+        if isinstance(msg, list):  # the unacked hash holds [message, exchange, routing_key]
+            msg = msg[0]
+        if msg.get("headers", {}).get("task") != RUN_JOB:
+            return None
+        body = msg["body"]
+        if msg.get("properties", {}).get("body_encoding") == "base64":
+            body = base64.b64decode(body)
+        args = json.loads(body)[0]
+        return str(args[0]) if args else None
+    except Exception:
+        return None
+
+
+def job_ids_in_broker(broker_url: str, queue: str, timeout_s: float = 4.0) -> set[str] | None:
+    """Ids of the jobs with a message in the broker: waiting in the queue or delivered and not yet
+    acknowledged. None when the broker is not Redis (nothing can be said)."""
+    if not broker_url.startswith(("redis://", "rediss://", "unix://")):
+        return None
+    import redis
+
+    r = redis.Redis.from_url(broker_url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s)
+    try:
+        ids: set[str] = set()
+        names = [queue] + [k for k in r.scan_iter(match=queue + "\x06\x16*", count=1000)]  # priority lists
+        for name in names:
+            start = 0
+            while True:
+                batch = r.lrange(name, start, start + 999)
+                if not batch:
+                    break
+                ids.update(j for j in map(_job_id_of, batch) if j)
+                start += len(batch)
+        for _tag, raw in r.hscan_iter("unacked", count=1000):
+            jid = _job_id_of(raw)
+            if jid:
+                ids.add(jid)
+        return ids
+    finally:
+        r.close()

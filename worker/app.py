@@ -10,7 +10,7 @@ connection is lost (they are redelivered), and child recycling by task count and
 from __future__ import annotations
 
 from celery import Celery
-from celery.signals import worker_process_init
+from celery.signals import worker_process_init, worker_ready, worker_shutdown
 
 from service.settings import get_settings
 
@@ -50,8 +50,32 @@ app = make_app()
 def _fresh_connections(**_):
     """A forked pool child must not share the parent's database connections."""
     from service.db import dispose_engines
+    import worker.tasks
 
     dispose_engines()
+    worker.tasks.IN_POOL_CHILD = True
+
+
+_reconciler = None
+
+
+@worker_ready.connect
+def _start_reconciler(**_):
+    """Every worker's main process runs the reconciler (stale heartbeats, queued jobs the broker lost)."""
+    global _reconciler
+    from service.db import migrate
+    from service.reconcile import Reconciler
+
+    s = get_settings()
+    migrate(s.db_url)
+    _reconciler = Reconciler(s)
+    _reconciler.start()
+
+
+@worker_shutdown.connect
+def _stop_reconciler(**_):
+    if _reconciler is not None:
+        _reconciler.stop()
 
 
 from celery.signals import setup_logging as _celery_setup_logging  # noqa: E402

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import os
 import shutil
+import threading
 import time
 import uuid
 
@@ -27,17 +28,86 @@ log = logging.getLogger("ocm.worker")
 CHANGE_KINDS = ("moved", "added", "removed", "changed")
 
 
+class Superseded(Cancelled):
+    """This attempt no longer owns the job (the reconciler or a cancel of an orphan moved it on)."""
+
+
+IN_POOL_CHILD = False  # set in prefork pool processes (worker.app's worker_process_init)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[-1].split()[0] != "Z"
+    except OSError:
+        return True
+
+
+def worker_gone_on(node: str):
+    """worker_gone for claim(): a process of this very node (same machine) that no longer exists."""
+    def gone(worker: str) -> bool:
+        w_node, _, pid = worker.rpartition(":")
+        return w_node == node and pid.isdigit() and int(pid) != os.getpid() and not _pid_alive(int(pid))
+    return gone
+
+
+class Heartbeat(threading.Thread):
+    """Writes the running attempt's heartbeat every interval; notices when the attempt lost the job.
+
+    In a prefork pool process it also watches the worker's main process: if that dies (kill -9),
+    this process ends too rather than run on unsupervised; the reconciler runs the job again."""
+
+    def __init__(self, db_url: str, job_id: str, attempt: int, interval_s: float, watch_parent: bool):
+        super().__init__(name=f"ocm-heartbeat-{job_id[:8]}", daemon=True)
+        self.db_url, self.job_id, self.attempt, self.interval = db_url, job_id, attempt, interval_s
+        self.watch_parent = watch_parent
+        self.parent = os.getppid()
+        self.lost = threading.Event()
+        self.stopped = threading.Event()
+
+    def run(self) -> None:
+        token = job_id_var.set(self.job_id)
+        next_beat = time.monotonic() + self.interval
+        while not self.stopped.wait(min(1.0, self.interval)):
+            if self.watch_parent and os.getppid() != self.parent:
+                log.error("the worker's main process is gone; this pool process ends (the job will run again)")
+                os._exit(70)
+            if time.monotonic() < next_beat:
+                continue
+            next_beat = time.monotonic() + self.interval
+            try:
+                if not jobstore.heartbeat(self.db_url, self.job_id, self.attempt):
+                    log.warning("the job is no longer this attempt's; stopping it", extra={"attempt": self.attempt})
+                    self.lost.set()
+                    return
+            except Exception as e:  # database busy or away: try again next time
+                log.warning("heartbeat failed: %s", type(e).__name__)
+        job_id_var.reset(token)
+
+    def stop(self) -> None:
+        self.stopped.set()
+
+
 class ProgressReporter:
     """The pipeline's progress callback: throttled writes to the job, cancel checks, stage timings."""
 
-    def __init__(self, db_url: str, job_id: str, interval_s: float):
+    def __init__(self, db_url: str, job_id: str, interval_s: float, lost: threading.Event | None = None):
         self.db_url, self.job_id, self.interval = db_url, job_id, interval_s
+        self.lost = lost
         self.last_write = 0.0
         self.stage = None
         self.stage_t0 = time.perf_counter()
         self.timings: dict[str, float] = {}
 
     def __call__(self, stage: str, fraction: float) -> None:
+        if self.lost is not None and self.lost.is_set():
+            raise Superseded("the job was moved on without this attempt")
         now = time.perf_counter()
         changed = stage != self.stage
         if changed:
@@ -78,8 +148,10 @@ def run_job(self, job_id: str) -> str:
 
 def _run(task, settings, db: str, job_id: str) -> str:
     storage = Storage(settings.data_dir)
-    worker = f"{task.request.hostname}:{os.getpid()}"
-    outcome, job = jobstore.claim(db, job_id, settings.max_attempts, worker)
+    node = task.request.hostname or "worker"
+    worker = f"{node}:{os.getpid()}"
+    outcome, job = jobstore.claim(db, job_id, settings.max_attempts, worker, settings.heartbeat_timeout_s,
+                                  worker_gone_on(node))
     if outcome == jobstore.Claim.SKIP:
         log.info("nothing to do: job %s", job.status if job else "deleted")
         if job is not None and job.status == CANCELLED:
@@ -90,6 +162,15 @@ def _run(task, settings, db: str, job_id: str) -> str:
         _notify(settings, job_id)
         return FAILED
     log.info("job started", extra={"attempt": job.attempts})
+    beat = Heartbeat(db, job_id, job.attempts, settings.heartbeat_interval_s, watch_parent=IN_POOL_CHILD)
+    beat.start()
+    try:
+        return _attempt(settings, db, storage, job_id, job, beat)
+    finally:
+        beat.stop()
+
+
+def _attempt(settings, db: str, storage: Storage, job_id: str, job, beat: Heartbeat) -> str:
 
     job_dir = storage.job_dir(job_id)
     # a redelivered job starts over cleanly: nothing of an earlier attempt is kept
@@ -99,7 +180,7 @@ def _run(task, settings, db: str, job_id: str) -> str:
         shutil.rmtree(p, ignore_errors=True)
     inputs = storage.inputs_dir(job_id)
     files = {k: inputs / v["file"] for k, v in (job.inputs or {}).items()}
-    reporter = ProgressReporter(db, job_id, settings.progress_interval_s)
+    reporter = ProgressReporter(db, job_id, settings.progress_interval_s, beat.lost)
     tmp = job_dir / f".result-{uuid.uuid4().hex[:8]}"
     status, error, summary = FAILED, None, None
     t0 = time.perf_counter()
@@ -112,6 +193,10 @@ def _run(task, settings, db: str, job_id: str) -> str:
         os.replace(tmp, storage.result_dir(job_id))
         summary = summarize(result.to_dict())
         status = SUCCEEDED
+    except Superseded:
+        shutil.rmtree(tmp, ignore_errors=True)
+        log.warning("attempt superseded; its work is dropped", extra={"attempt": job.attempts})
+        return "superseded"
     except Cancelled:
         status = CANCELLED
     except InputError as e:
@@ -129,7 +214,9 @@ def _run(task, settings, db: str, job_id: str) -> str:
         shutil.rmtree(tmp, ignore_errors=True)
     timings = reporter.close()
     timings["total"] = round(time.perf_counter() - t0, 3)
-    jobstore.finish(db, job_id, status, error=error, summary=summary, timings=timings)
+    if not jobstore.finish(db, job_id, status, error=error, summary=summary, timings=timings, attempt=job.attempts):
+        log.warning("the job was moved on meanwhile; this attempt's outcome (%s) is dropped", status)
+        return "superseded"
     log.info("job %s", status, extra={"status": status, "code": error[0] if error else None})
     _notify(settings, job_id)
     return status

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hmac
 import os
 import tempfile
 
@@ -58,9 +59,20 @@ async def readyz(request: Request):
     return problem_response(503, f"Not ready: {bad}.", "not_ready", checks=checks)
 
 
-@router.get("/metrics", summary="Prometheus metrics",
-            responses={200: {"content": {"text/plain": {"schema": {"type": "string"}}}}},
+@router.get("/metrics", summary="Prometheus metrics (operators: Authorization: Bearer OCM_METRICS_TOKEN)",
+            responses={200: {"content": {"text/plain": {"schema": {"type": "string"}}}},
+                       401: {"model": ProblemDetail, "content": {"application/problem+json": {}}},
+                       403: {"model": ProblemDetail, "content": {"application/problem+json": {}}}},
             response_class=Response)
 async def metrics(request: Request) -> Response:
-    data = await run_in_threadpool(generate_latest, request.app.state.metrics.registry)
+    token = request.app.state.settings.metrics_token
+    if not token:
+        return problem_response(403, "Metrics are for operators: set OCM_METRICS_TOKEN and send it as a bearer token.",
+                                "metrics_disabled", instance="/metrics")
+    given = request.headers.get("authorization", "")
+    scheme, _, value = given.partition(" ")
+    if scheme.lower() != "bearer" or not hmac.compare_digest(value.strip().encode(), token.encode()):
+        return problem_response(401, "Missing or wrong metrics token.", "unauthorized",
+                                {"WWW-Authenticate": 'Bearer realm="ocm-metrics"'}, instance="/metrics")
+    data = await run_in_threadpool(generate_latest, request.app.state.metrics.scrape_registry)
     return Response(data, media_type=CONTENT_TYPE_LATEST)

@@ -7,6 +7,7 @@ import json
 import logging
 import os
 import shutil
+from datetime import timedelta
 from email.utils import parsedate_to_datetime
 from typing import Annotated, Literal
 
@@ -15,15 +16,15 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse, Response
 from starlette.responses import MalformedRangeHeader, RangeNotSatisfiable
 from pydantic import ValidationError
-from sqlalchemy import delete, select
+from sqlalchemy import and_, delete, func, or_, select
 from sqlalchemy.exc import IntegrityError
 from sse_starlette.sse import EventSourceResponse
 
 from pipeline.config import PipelineConfig  # pydantic only: the service imports no other pipeline module
-from service import jobstore, limits, netguard
+from service import jobstore, limits, netguard, reconcile
 from service.jsondepth import TooDeep, check_depth
 from service.auth import Caller, current_caller
-from service.db import FINAL_STATES, QUEUED, RUNNING, SUCCEEDED, Job, new_id, session_scope
+from service.db import FINAL_STATES, QUEUED, RUNNING, SUCCEEDED, Job, new_id, session_scope, utcnow
 from service.problems import PROBLEM_JSON, Problem
 from service.queue import enqueue_job
 from service.schemas import Job as JobOut, JobForm, JobList, ProblemDetail
@@ -125,6 +126,7 @@ async def _submit(request: Request, caller: Caller, idempotency_key: str | None,
             if prior is not None:
                 if prior.request_hash != parsed.digest:
                     raise Problem(422, "This Idempotency-Key was used with another payload.", "idempotency_mismatch")
+                await _resend_if_lost(settings, prior)
                 return _accepted(prior, replayed=True)
 
         if idempotency_key:
@@ -186,6 +188,18 @@ def _parse_config(text: str) -> dict | None:
         raise Problem(422, "config is out of this service's bounds: " + "; ".join(
             f"{'.'.join(b['loc'])}: {b['msg']}" for b in bad), "bad_config", errors=bad)
     return config
+
+
+async def _resend_if_lost(settings, job: Job) -> None:
+    """A replayed queued job that the broker lost (Redis restarted empty, the API killed before the
+    enqueue) is sent again now instead of waiting for the reconciler; bounded in time, never fatal."""
+    if job.status != QUEUED:
+        return
+    try:
+        await asyncio.wait_for(run_in_threadpool(reconcile.resend_if_lost, settings, job),
+                               settings.broker_timeout_s + 1)
+    except Exception as e:  # the reconciler will see to it
+        log.warning("replay: could not check the broker: %s", type(e).__name__, extra={"job_id": job.id})
 
 
 def _by_idempotency_key(db_url: str, tenant: str, key: str) -> Job | None:
@@ -257,9 +271,14 @@ async def job_events(request: Request, job_id: JobId, caller: Annotated[Caller, 
 @router.post("/{job_id}/cancel", status_code=202, response_model=JobOut, summary="Cooperative cancel",
              responses=_problems(401, 404, 409, 422))
 def cancel_job(request: Request, job_id: JobId, caller: Annotated[Caller, Depends(current_caller)]):
-    db_url = request.app.state.settings.db_url
+    settings = request.app.state.settings
+    db_url = settings.db_url
     job = _load(request, caller, job_id)
-    if job.status in FINAL_STATES or jobstore.request_cancel(db_url, job_id) is None:
+    if job.status in FINAL_STATES:
+        raise Problem(409, f"The job is already {job.status}.", "job_final")
+    # a running job whose worker is gone (no heartbeat) is cancelled at once: nobody would see the flag
+    if not jobstore.cancel_orphan(db_url, job_id, settings.heartbeat_timeout_s) and \
+            jobstore.request_cancel(db_url, job_id) is None:
         job = jobstore.get(db_url, job_id)
         raise Problem(409, f"The job is already {job.status if job else 'gone'}.", "job_final")
     return JSONResponse(jobstore.to_out(jobstore.get(db_url, job_id)).model_dump(mode="json"), status_code=202)
@@ -270,8 +289,11 @@ def cancel_job(request: Request, job_id: JobId, caller: Annotated[Caller, Depend
 def delete_job(request: Request, job_id: JobId, caller: Annotated[Caller, Depends(current_caller)]):
     settings, storage = request.app.state.settings, request.app.state.storage
     _load(request, caller, job_id)
-    with session_scope(settings.db_url) as s:
-        n = s.execute(delete(Job).where(Job.id == job_id, Job.tenant == caller.tenant, Job.status != RUNNING)).rowcount
+    cutoff = utcnow() - timedelta(seconds=settings.heartbeat_timeout_s)
+    orphaned = and_(Job.status == RUNNING, func.coalesce(Job.heartbeat_at, Job.attempt_started_at) < cutoff)
+    with session_scope(settings.db_url) as s:  # running: only when its worker is gone (no heartbeat)
+        n = s.execute(delete(Job).where(Job.id == job_id, Job.tenant == caller.tenant,
+                                        or_(Job.status != RUNNING, orphaned))).rowcount
     if n != 1:
         if jobstore.get(settings.db_url, job_id, caller.tenant) is None:
             raise _not_found(job_id)

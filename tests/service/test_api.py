@@ -17,11 +17,13 @@ from svc_harness import Deployment, submit, wait_for
 PROBLEM = "application/problem+json"
 MAX_UPLOAD = 1 << 20
 QUOTA = 30
+METRICS_TOKEN = "metrics-" + "x" * 24
 
 
 @pytest.fixture(scope="module", params=["sqlite", "postgresql"])
 def svc(request, deployment_factory) -> Deployment:
-    d = deployment_factory(request.param, OCM_MAX_UPLOAD_BYTES=MAX_UPLOAD, OCM_MAX_QUEUED_PER_TENANT=QUOTA)
+    d = deployment_factory(request.param, OCM_MAX_UPLOAD_BYTES=MAX_UPLOAD, OCM_MAX_QUEUED_PER_TENANT=QUOTA,
+                           OCM_METRICS_TOKEN=METRICS_TOKEN)
     d.start_api()
     d.keys = {t: d.new_key(t) for t in ("alice", "bob", "flood")}
     return d
@@ -54,8 +56,22 @@ def test_health_ready_metrics(svc):
         assert c.get("/healthz").json()["status"] == "ok"
         ready = c.get("/readyz")
         assert ready.status_code == 200 and ready.json()["checks"] == {"database": "ok", "broker": "ok", "storage": "ok"}
-        m = c.get("/metrics")
+        assert_problem(c.get("/metrics"), 401, "unauthorized")  # operators only
+        assert_problem(c.get("/metrics", headers={"Authorization": "Bearer wrong"}), 401)
+        assert_problem(c.get("/metrics", headers={"Authorization": f"Bearer {svc.keys['alice']}"}), 401)  # a tenant key
+        m = c.get("/metrics", headers={"Authorization": f"Bearer {METRICS_TOKEN}"})
         assert m.status_code == 200 and "ocm_http_requests_total" in m.text and 'ocm_jobs{status="queued"}' in m.text
+        assert "ocm_jobs_orphaned" in m.text
+
+
+def test_metrics_are_off_without_an_operator_token(tmp_path, svc):
+    d = Deployment(tmp_path, svc.db_url)
+    try:
+        d.start_api()
+        with d.client(None) as c:
+            assert_problem(c.get("/metrics"), 403, "metrics_disabled")
+    finally:
+        d.stop()
 
 
 def test_missing_wrong_and_revoked_keys_are_401(svc, pair):
