@@ -12,7 +12,7 @@ CLEANUP = "ocm.cleanup"
 
 
 @lru_cache(maxsize=8)
-def producer(broker_url: str, timeout_s: float = 4.0) -> Celery:
+def producer(broker_url: str, timeout_s: float = 3.0) -> Celery:
     app = Celery("ocm-api", broker=broker_url)
     t = max(0.5, timeout_s / 2)
     app.conf.update(broker_connection_retry_on_startup=False, broker_connection_timeout=t,
@@ -21,7 +21,7 @@ def producer(broker_url: str, timeout_s: float = 4.0) -> Celery:
     return app
 
 
-def enqueue_job(broker_url: str, queue: str, job_id: str, timeout_s: float = 4.0) -> None:
+def enqueue_job(broker_url: str, queue: str, job_id: str, timeout_s: float = 3.0) -> None:
     """Send the job's id to the workers; raises when the broker does not take it within about timeout_s."""
     producer(broker_url, timeout_s).send_task(RUN_JOB, args=[job_id], queue=queue, retry=True,
                                               retry_policy={"max_retries": 1, "interval_start": 0.1,
@@ -68,7 +68,7 @@ def _job_id_of(raw: bytes | str) -> str | None:
         return None
 
 
-def job_ids_in_broker(broker_url: str, queue: str, timeout_s: float = 4.0) -> set[str] | None:
+def job_ids_in_broker(broker_url: str, queue: str, timeout_s: float = 3.0) -> set[str] | None:
     """Ids of the jobs with a message in the broker: waiting in the queue or delivered and not yet
     acknowledged. None when the broker is not Redis (nothing can be said)."""
     if not broker_url.startswith(("redis://", "rediss://", "unix://")):

@@ -52,7 +52,7 @@ class Settings(BaseSettings):
     queued_grace_s: float = Field(
         30.0, gt=0, description="A queued job older than this without a message in the broker is sent again.")
     broker_timeout_s: float = Field(
-        4.0, gt=0, le=30, description="Submitting to the broker gives up after this (503 broker_unavailable).")
+        3.0, gt=0, le=30, description="Submitting to the broker gives up after this (503 broker_unavailable).")
     body_timeout_s: float = Field(
         30.0, gt=0, description="An upload that sends nothing for this long is answered 408 and dropped.")
     max_concurrent_uploads: int = Field(
