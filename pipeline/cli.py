@@ -1,6 +1,6 @@
 """The ``ocm`` command line.
 
-    ocm detect REFERENCE RESCAN [--poses P] [--rescan-to-reference T] [--config FILE] --out DIR
+    ocm detect REFERENCE RESCAN [--poses P] [--rescan-to-reference T] [--align MODE] [--config FILE] --out DIR
     ocm config                      print the default configuration as JSON
     ocm synth --out DIR --seed N    write a synthetic scan pair with ground truth
     ocm eval RESULT_DIR TRUTH_DIR   score a result against ground truth
@@ -84,6 +84,8 @@ def _cmd_detect(args) -> int:
         overrides["descriptor.name"] = args.descriptor
     if args.optimizer:
         overrides["optimization.method"] = args.optimizer
+    if args.align:
+        overrides["alignment.mode"] = args.align
     cfg = _load_config(args.config, overrides)
     from tqdm import tqdm
 
@@ -250,6 +252,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--config", help="JSON configuration (see `ocm config`)")
     d.add_argument("--descriptor", choices=["fpfh", "dgcnn"], help="override descriptor.name")
     d.add_argument("--optimizer", choices=["graphcut", "cutpursuit"], help="override optimization.method")
+    d.add_argument("--align", choices=["auto", "refine", "off"],
+                   help="override alignment.mode: auto (default; keep the pose when the scans agree, else a "
+                   "global search, then robust refinement), refine (only the refinement), off")
     d.add_argument("--method", default="ours",
                    choices=["ours", "palazzolo", "taneja", "ransac-inliers", "gt-transforms"],
                    help="ours (default) or a baseline of the paper (see pipeline/baselines.py)")

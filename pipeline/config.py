@@ -30,6 +30,53 @@ class InputConfig(_Strict):
         2_000_000, gt=100, description="Refuse scans whose working point set would exceed this.")
 
 
+class AlignmentConfig(_Strict):
+    """The alignment stage before step 1: rescan onto reference (``pipeline/alignment.py``). Ours."""
+
+    mode: Literal["auto", "refine", "off"] = Field(
+        "auto", description="auto: keep the current pose when robust ICP from it converges with high overlap, "
+        "else a global search over the room's structure (up, wall directions, occupancy correlation; FPFH + "
+        "RANSAC when that is poor), then the robust refinement; refine: only the refinement; off: nothing.")
+    voxel: float = Field(0.05, gt=0, description="Both scans are thinned to this voxel (m) for the stage.")
+    max_points: int = Field(40000, ge=100, description="At most this many thinned points per scan (seeded "
+                            "subsample): bounds the time on large scans.")
+    icp_points: int = Field(10000, ge=100, description="Rescan points (seeded subsample) that the ICP moves "
+                            "onto all the reference's thinned points.")
+    screen_points: int = Field(3000, ge=100, description="Rescan points of the one coarse ICP that screens "
+                               "each global hypothesis.")
+    probe_points: int = Field(5000, ge=100, description="Points per scan on which the overlap is measured.")
+    normal_radius: float = Field(0.12, gt=0, description="Normal estimation radius (m).")
+    icp_distance: float = Field(0.1, gt=0, description="Robust ICP correspondence distance (m), first this, "
+                                "then half of it.")
+    tukey_k: float = Field(0.05, gt=0, description="Tukey kernel width (m) of the point-to-plane residuals, "
+                           "first this, then half of it: moved furniture beyond it gets no weight.")
+    icp_iterations: int = Field(30, ge=1, description="ICP iterations per run.")
+    overlap_distance: float = Field(0.05, gt=0, description="A point on a non-horizontal surface with a point "
+                                    "of the other scan within this (m) overlaps (the larger share of the two scans).")
+    agree_overlap: float = Field(0.5, gt=0, le=1, description="auto: the scans already agree when ICP from the "
+                                 "current pose reaches this overlap with a small correction.")
+    agree_motion: float = Field(0.5, gt=0, description="auto: a small correction moves no point more than this (m).")
+    agree_rotation_deg: float = Field(10.0, gt=0, description="auto: ... and rotates by at most this (deg).")
+    keep_motion: float = Field(
+        0.005, ge=0, description="A refinement moving no point of the scan more than this (m) is not applied: "
+        "scans that agree within noise keep the identity exactly.")
+    min_overlap: float = Field(0.35, gt=0, le=1, description="Below this overlap after the best alignment the "
+                               "run is refused (alignment_failed): revisits of one real room overlap by 0.45-0.96, "
+                               "different rooms by at most 0.27.")
+    prefer_margin: float = Field(0.02, ge=0, description="auto: the current pose wins over a global hypothesis "
+                                 "whose overlap is at most this much higher (symmetric rooms).")
+    correlation_cell: float = Field(0.15, gt=0, description="Occupancy cell (m) of the translation search.")
+    wall_peaks: int = Field(1, ge=1, description="Dominant wall directions per scan (each gives 4 yaws).")
+    translations_per_yaw: int = Field(2, ge=1, description="Translation peaks kept per yaw hypothesis.")
+    refine_hypotheses: int = Field(3, ge=1, description="The best hypotheses by overlap refined by ICP.")
+    fpfh_voxel: float = Field(0.1, gt=0, description="Voxel (m) of the FPFH + RANSAC fallback.")
+    ransac_iterations: int = Field(100000, ge=1, description="RANSAC iterations of the fallback.")
+    check_units: bool = Field(True, description="Refuse a rescan whose extent and spacing differ from the "
+                              "reference's by a factor near 10, 100 or 1000 (units_mismatch).")
+    units_tolerance: float = Field(2.0, gt=1, description="... within this factor of 10, 100 or 1000.")
+    seed: int = Field(0, description="Random seed of the subsample and RANSAC.")
+
+
 class ViewsConfig(_Strict):
     """Viewpoints generated when no poses are given (see ``pipeline/views.py``)."""
 
@@ -226,6 +273,7 @@ class PipelineConfig(_Strict):
     """All stages. ``PipelineConfig.model_validate(dict)`` refuses unknown keys."""
 
     input: InputConfig = InputConfig()
+    alignment: AlignmentConfig = AlignmentConfig()
     views: ViewsConfig = ViewsConfig()
     detection: DetectionConfig = DetectionConfig()
     supervoxels: SupervoxelConfig = SupervoxelConfig()

@@ -1,6 +1,6 @@
 """The whole method, stage by stage: ``detect_changes``.
 
-    load -> views -> step 1 (render + detect) -> supervoxels -> descriptors
+    load -> alignment -> views -> step 1 (render + detect) -> supervoxels -> descriptors
          -> step 2 (registration) -> step 3 (optimization) -> step 4 (objects)
 
 ``method`` picks what runs after step 1: ``ours``, or one of the paper's baselines
@@ -23,6 +23,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
+from .alignment import Alignment, UpEstimate, align_scans, up_from_poses
 from .config import PipelineConfig
 from .detection import detect_initial_changes, render_depths
 from .errors import InputError
@@ -39,7 +40,7 @@ from .views import Camera, generate_views, load_poses
 ProgressFn = Callable[[str, float], None]
 
 # share of the run each stage takes (for the overall fraction)
-STAGES = {"load": 0.05, "views": 0.02, "render": 0.25, "detect": 0.08, "supervoxels": 0.15,
+STAGES = {"load": 0.05, "alignment": 0.03, "views": 0.02, "render": 0.22, "detect": 0.08, "supervoxels": 0.15,
           "descriptors": 0.15, "registration": 0.08, "optimization": 0.1, "objects": 0.12,
           "taneja": 0.1, "ransac-inliers": 0.02}
 
@@ -111,6 +112,23 @@ def oriented_normals(points: np.ndarray, radius: float, eyes: np.ndarray) -> np.
     return n
 
 
+def _load_rescan(path, cfg: PipelineConfig, ref: Scan) -> Scan:
+    """The rescan; one too large to be in metres beside a reference that is becomes ``units_mismatch``
+    naming the likely factor (a room in millimetres spans thousands of units)."""
+    import re
+    try:
+        return load_scan(path, cfg.input, "rescan")
+    except InputError as exc:
+        found = re.search(r"scene extent (\d+) m", str(exc))
+        if exc.code != "scene_too_large" or not found or not cfg.alignment.check_units:
+            raise
+        ref_extent = max(float(np.ptp(ref.points, axis=0).max()), 1e-9)
+        factor = min((10, 100, 1000), key=lambda f: abs(np.log(float(found.group(1)) / ref_extent / f)))
+        raise InputError(f"alignment: the rescan spans {found.group(1)} units against the reference's "
+                         f"{ref_extent:.3g} m: it looks like it is not in metres (likely factor {factor}), "
+                         "convert it to metres", "units_mismatch") from None
+
+
 def _as_config(config) -> PipelineConfig:
     if config is None:
         return PipelineConfig()
@@ -165,14 +183,24 @@ class _Run:
         prog.stage("load")
         self.ref = reference if isinstance(reference, Scan) else load_scan(reference, cfg.input, "reference")
         prog.report(0.5)
-        res = rescan if isinstance(rescan, Scan) else load_scan(rescan, cfg.input, "rescan")
+        res = rescan if isinstance(rescan, Scan) else _load_rescan(rescan, cfg, self.ref)
+        given = np.eye(4)
         if rescan_to_reference is not None:
-            m = (rescan_to_reference if isinstance(rescan_to_reference, np.ndarray)
-                 else load_transform(rescan_to_reference))
-            res = transform_scan(res, m)
+            given = (rescan_to_reference if isinstance(rescan_to_reference, np.ndarray)
+                     else load_transform(rescan_to_reference))
+            res = transform_scan(res, given)
+        ta = time.perf_counter()
+        self.stage_time["load"] = ta - t0
+        prog.stage("alignment")   # from the given transform, if any; never moves the reference
+        self.alignment: Alignment = align_scans(self.ref.points, res.points, cfg.alignment, self.ref.spacing,
+                                                res.spacing)
+        if self.alignment.method not in ("identity", "off"):
+            res = transform_scan(res, self.alignment.matrix)
+        self.rescan_to_reference = self.alignment.matrix @ given   # the whole transform applied
+        self.given_transform = rescan_to_reference is not None
         self.res = res
         t1 = time.perf_counter()
-        self.stage_time["load"] = t1 - t0
+        self.stage_time["alignment"] = t1 - ta
         prog.stage("views")
         if poses is None:
             self.cameras = generate_views(self.ref.points, cfg.views)
@@ -182,6 +210,9 @@ class _Run:
             self.cameras = [c.scaled(cfg.views.render_scale) for c in cams]
             self.pose_source = "given"
         self.stage_time["views"] = time.perf_counter() - t1
+        # up: the cameras' upright axis when poses are given, else the reference's floor
+        up = up_from_poses([c.camera_to_world for c in self.cameras]) if poses is not None else None
+        self.up: UpEstimate = up if up is not None else self.alignment.up_reference
         self._cache: dict = {}
         self._nested: list[float] = []
 
@@ -359,7 +390,7 @@ def run_methods(reference: str | Path | Scan, rescan: str | Path | Scan, methods
     cfg = _as_config(config)
     prog = _Progress(progress)
     run = _Run(reference, rescan, poses, cfg, prog, rescan_to_reference)
-    base = {k: run.stage_time[k] for k in ("load", "views")}
+    base = {k: run.stage_time[k] for k in ("load", "alignment", "views")}
     outputs = {m: run.method(m, gt_transforms) for m in methods}
     prog.finish()
     initial = run.initial()
@@ -373,6 +404,9 @@ def run_methods(reference: str | Path | Scan, rescan: str | Path | Scan, methods
         timings["total"] = sum(timings.values())
         inputs = {"reference": {"kind": ref.kind, "points": ref.num_points},
                   "rescan": {"kind": res.kind, "points": res.num_points},
+                  "alignment": {**run.alignment.to_dict(), "matrix": np.round(run.rescan_to_reference, 6).tolist(),
+                                "given_transform": run.given_transform},
+                  "up": run.up.to_dict(),
                   "views": len(run.cameras), "poses": run.pose_source, "coverage": round(initial.coverage, 4),
                   "threshold_m": round(initial.threshold, 4),
                   "surface_tolerance_m": round(initial.tolerance, 4),

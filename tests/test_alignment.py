@@ -1,0 +1,301 @@
+"""The alignment stage (``pipeline/alignment.py``): scans that agree keep the identity,
+residual misalignment is refined away, unaligned real revisits are aligned on their static
+part, other units and scans of other rooms are refused with their codes, up is estimated.
+
+Tests on real scans read ``../shared/data`` (not part of the repository) and skip, naming
+the missing path, when it is absent.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pytest
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from pipeline.alignment import (align_scans, estimate_up, max_motion, rotation_angle_deg, rotation_onto,
+                                up_from_poses)
+from pipeline.config import AlignmentConfig, PipelineConfig
+from pipeline.errors import InputError
+from pipeline.io import scan_from_arrays, transform_points, write_points_ply
+from pipeline.synth import SynthConfig, make_pair
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+SCANNET = SHARED / "data" / "scannet_votenet_instances"
+STRUCTURE = (1, 2, 22)     # NYU40 wall, floor, ceiling
+
+
+def _need(path: Path) -> Path:
+    if not path.exists():
+        pytest.skip(f"needs {path} (shared data is not part of the repository)")
+    return path
+
+
+def _rigid(yaw_deg: float, t, tilt_deg: float = 0.0) -> np.ndarray:
+    m = np.eye(4)
+    r = Rotation.from_euler("z", yaw_deg, degrees=True)
+    if tilt_deg:
+        r = Rotation.from_euler("x", tilt_deg, degrees=True) * r
+    m[:3, :3] = r.as_matrix()
+    m[:3, 3] = t
+    return m
+
+
+def _error(found: np.ndarray, true: np.ndarray, points: np.ndarray) -> tuple[float, float]:
+    """(largest displacement m over the points' box, rotation deg) between two rescan->reference maps."""
+    d = found @ np.linalg.inv(true)
+    return max_motion(d, points), rotation_angle_deg(d)
+
+
+@pytest.fixture(scope="module")
+def synth_scans():
+    pair = make_pair(1, SynthConfig(point_cloud=True))
+    r, s = pair.reference, pair.rescan
+    return scan_from_arrays(r.points, r.colors, None), scan_from_arrays(s.points, s.colors, None)
+
+
+def _real(scene: str):
+    v = np.load(_need(SCANNET / f"{scene}_vert.npy")).astype(np.float64)
+    sem = np.load(_need(SCANNET / f"{scene}_sem_label.npy"))
+    ins = np.load(_need(SCANNET / f"{scene}_ins_label.npy"))
+    return v[:, :3], v[:, 3:] / 255.0, sem, ins
+
+
+def structure_agreement(ref_pts, ref_sem, res_pts, res_sem, m, reach=0.1):
+    """(point-to-plane RMS m of the rescan's structure points within ``reach`` of the reference's
+    structure, share of its wall points that have one): the bench's success measure."""
+    a = ref_pts[np.isin(ref_sem, STRUCTURE)]
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(a))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.1, max_nn=30))
+    nrm = np.asarray(pcd.normals)
+    sel = np.isin(res_sem, STRUCTURE)
+    q = transform_points(m, res_pts[sel])
+    d, j = cKDTree(a).query(q, distance_upper_bound=reach)
+    hit = np.isfinite(d)
+    p2p = np.abs(np.einsum("ij,ij->i", q[hit] - a[j[hit]], nrm[j[hit]]))
+    walls = res_sem[sel] == 1
+    return float(np.sqrt(np.mean(p2p ** 2))), float(hit[walls].mean())
+
+
+# ----------------------------------------------------------------------------------------------
+# synthetic: already aligned, residual misalignment, units
+
+
+def test_scans_that_agree_keep_the_identity(synth_scans):
+    ref, res = synth_scans
+    al = align_scans(ref.points, res.points, AlignmentConfig(), ref.spacing, res.spacing)
+    assert al.method == "identity"
+    assert np.array_equal(al.matrix, np.eye(4))
+    assert al.overlap > 0.8 and al.confidence == 1.0
+
+
+def test_residual_misalignment_is_refined_and_off_keeps_it(synth_scans):
+    ref, res = synth_scans
+    true = _rigid(0.8, [0.015, -0.01, 0.005], tilt_deg=0.4)          # rescan -> reference
+    moved = transform_points(np.linalg.inv(true), res.points)
+    al = align_scans(ref.points, moved, AlignmentConfig(mode="refine"))
+    assert al.method == "icp"
+    t_err, r_err = _error(al.matrix, true, ref.points)
+    assert t_err < 0.005 and r_err < 0.1, (t_err, r_err)
+    before, _ = _error(np.eye(4), true, ref.points)
+    assert before > 0.05
+    off = align_scans(ref.points, moved, AlignmentConfig(mode="off"))
+    assert off.method == "off" and np.array_equal(off.matrix, np.eye(4))
+
+
+def test_turned_synthetic_pair_is_found_by_auto(synth_scans):
+    ref, res = synth_scans
+    true = _rigid(-123.0, [2.1, -0.7, 0.3], tilt_deg=1.5)
+    moved = transform_points(np.linalg.inv(true), res.points)
+    al = align_scans(ref.points, moved, AlignmentConfig())
+    assert al.method != "icp"
+    t_err, r_err = _error(al.matrix, true, ref.points)
+    assert t_err < 0.05 and r_err < 2.0, (t_err, r_err)
+    with pytest.raises(InputError) as exc:   # refine alone cannot get there, and says so
+        align_scans(ref.points, moved, AlignmentConfig(mode="refine"))
+    assert exc.value.code == "alignment_failed"
+
+
+@pytest.mark.parametrize("factor", [100, 10])
+def test_rescan_in_other_units_is_refused_naming_the_factor(synth_scans, factor):
+    ref, res = synth_scans
+    big = scan_from_arrays(res.points * factor, res.colors, None)
+    with pytest.raises(InputError) as exc:
+        align_scans(ref.points, big.points, AlignmentConfig(), ref.spacing, big.spacing)
+    assert exc.value.code == "units_mismatch"
+    assert f"factor {factor}" in str(exc.value)
+
+
+def test_partial_rescan_is_not_a_units_mismatch(synth_scans):
+    ref, res = synth_scans
+    x = res.points[:, 0]
+    part = res.points[x < np.percentile(x, 35)]           # a third of the room, same units
+    al = align_scans(ref.points, part, AlignmentConfig(), ref.spacing, res.spacing)
+    assert al.method == "identity"
+
+
+def test_millimetre_rescan_file_is_refused_by_the_pipeline(synth_scans, tmp_path):
+    from pipeline import detect_changes
+    ref, res = synth_scans
+    write_points_ply(tmp_path / "ref.ply", ref.points, ref.colors)
+    write_points_ply(tmp_path / "res_mm.ply", res.points * 1000.0, res.colors)
+    with pytest.raises(InputError) as exc:
+        detect_changes(tmp_path / "ref.ply", tmp_path / "res_mm.ply")
+    assert exc.value.code == "units_mismatch" and "factor 1000" in str(exc.value)
+
+
+def test_cli_refuses_a_centimetre_rescan_with_exit_2_and_one_line(synth_scans, tmp_path):
+    ref, res = synth_scans
+    write_points_ply(tmp_path / "ref.ply", ref.points, ref.colors)
+    write_points_ply(tmp_path / "res_cm.ply", res.points * 100.0, res.colors)
+    env = {k: v for k, v in os.environ.items() if k != "OCM_TRACEBACK"}
+    p = subprocess.run([sys.executable, "-m", "pipeline.cli", "detect", tmp_path / "ref.ply",
+                        tmp_path / "res_cm.ply", "--out", tmp_path / "out", "--quiet"],
+                       capture_output=True, text=True, env=env, timeout=300)
+    assert p.returncode == 2
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "factor 100" in lines[0], p.stderr
+
+
+def test_config_takes_the_mode_and_refuses_others():
+    assert PipelineConfig().alignment.mode == "auto"
+    assert PipelineConfig.model_validate({"alignment": {"mode": "refine"}}).alignment.mode == "refine"
+    with pytest.raises(Exception):
+        PipelineConfig.model_validate({"alignment": {"mode": "always"}})
+
+
+# ----------------------------------------------------------------------------------------------
+# up
+
+
+def test_up_of_a_synthetic_room_turned_y_up(synth_scans):
+    ref, _ = synth_scans
+    r = rotation_onto(np.array([0, 0, 1.0]), np.array([0, 1.0, 0]))
+    up = estimate_up(ref.points @ r.T)
+    assert up.method == "floor"
+    assert np.degrees(np.arccos(np.clip(up.vector @ [0, 1.0, 0], -1, 1))) < 1.0
+    assert up.to_dict()["axis"] == "+y"
+
+
+def test_up_from_poses_of_upright_cameras():
+    from pipeline.views import look_at
+    rng = np.random.default_rng(0)
+    tilt = rotation_onto(np.array([0, 0, 1.0]), np.array([0.1, -0.2, 1.0]))
+    poses = []
+    for _ in range(20):
+        eye = rng.uniform(-2, 2, 3)
+        c2w = look_at(eye, eye + np.r_[rng.normal(size=2), -0.5])   # upright cameras, z up
+        m = np.eye(4)
+        m[:3, :3] = tilt
+        poses.append(m @ c2w)
+    up = up_from_poses(poses)
+    want = tilt @ [0, 0, 1.0]
+    assert np.degrees(np.arccos(np.clip(up.vector @ want, -1, 1))) < 0.5
+
+
+@pytest.mark.shared_data
+@pytest.mark.parametrize("scene", ["scene0000_00", "scene0005_01", "scene0009_02"])
+def test_up_of_real_scans_y_up_and_tilted(scene):
+    pts, _, sem, _ = _real(scene)
+    floor = pts[sem == 2] - pts[sem == 2].mean(axis=0)
+    _, vec = np.linalg.eigh(floor.T @ floor)
+    true = vec[:, 0] * np.sign(vec[2, 0])      # the labelled floor's normal (least squares), upwards
+    for rot in (rotation_onto(np.array([0, 0, 1.0]), np.array([0, 1.0, 0])),          # +y up (ARKit)
+                Rotation.from_euler("xyz", [70, -20, 35], degrees=True).as_matrix()):
+        up = estimate_up(pts @ rot.T)
+        err = np.degrees(np.arccos(np.clip(up.vector @ (rot @ true), -1, 1)))
+        assert err < 3.0, (scene, err)
+
+
+# ----------------------------------------------------------------------------------------------
+# real revisits
+
+
+@pytest.mark.shared_data
+def test_unaligned_real_revisit_is_aligned():
+    # scene0003_00 and _01 are two real visits of one room, turned by about 90 degrees
+    a, _, sem_a, _ = _real("scene0003_00")
+    b, _, sem_b, _ = _real("scene0003_01")
+    rms0, walls0 = structure_agreement(a, sem_a, b, sem_b, np.eye(4))
+    assert walls0 < 0.4     # unaligned
+    al = align_scans(a, b, AlignmentConfig())
+    assert al.method != "identity"
+    rms, walls = structure_agreement(a, sem_a, b, sem_b, al.matrix)
+    assert rms < 0.03 and walls > 0.8, (rms, walls)
+    assert al.overlap > 0.8 and al.confidence > 0.5, (al.overlap, al.confidence)
+
+
+@pytest.mark.shared_data
+def test_half_room_change_still_aligns_on_the_static_part():
+    pts, _, sem, ins = _real("scene0009_00")
+    rng = np.random.default_rng(3)
+    # the rescan: another sampling of the surface (the other half of the points), 4 mm noise
+    take = rng.random(len(pts)) < 0.5
+    ref_pts, res_pts = pts[take], pts[~take] + rng.normal(0, 0.004, ((~take).sum(), 3))
+    res_sem, res_ins = sem[~take], ins[~take]
+    # every piece of furniture in one half of the room moved by 0.6 m and turned, or removed
+    furniture = ~np.isin(res_sem, STRUCTURE) & (res_ins > 0)
+    half = res_pts[:, 1] > np.median(res_pts[:, 1])
+    drop = np.zeros(len(res_pts), dtype=bool)
+    changed = 0
+    for k in np.unique(res_ins[furniture & half]):
+        obj = (res_ins == k) & furniture
+        if k % 3 == 0:
+            drop |= obj
+        else:
+            c = res_pts[obj].mean(axis=0)
+            m = _rigid(40.0 * (1 if k % 2 else -1), [0, 0, 0])
+            res_pts[obj] = (res_pts[obj] - c) @ m[:3, :3].T + c + [0.6, -0.3, 0]
+        changed += int(obj.sum())
+    res_pts, res_sem = res_pts[~drop], res_sem[~drop]
+    assert changed > 0.15 * len(res_pts)   # a large change, not a token one
+    true = _rigid(137.0, [1.8, -2.4, 0.2], tilt_deg=1.0)
+    moved = transform_points(np.linalg.inv(true), res_pts)
+    al = align_scans(ref_pts, moved, AlignmentConfig())
+    t_err, r_err = _error(al.matrix, true, ref_pts)
+    assert t_err < 0.03 and r_err < 0.5, (t_err, r_err)
+
+
+@pytest.mark.shared_data
+def test_scans_of_different_rooms_are_refused():
+    a, _, _, _ = _real("scene0002_00")
+    b, _, _, _ = _real("scene0007_00")
+    with pytest.raises(InputError) as exc:
+        align_scans(a, b, AlignmentConfig())
+    assert exc.value.code == "alignment_failed"
+    assert "overlap" in str(exc.value)
+
+
+# ----------------------------------------------------------------------------------------------
+# the pipeline
+
+
+@pytest.mark.slow
+def test_pipeline_aligns_a_turned_rescan_and_reports_it(tmp_path):
+    """A synthetic pair whose rescan is turned and shifted, no rescan-to-reference: the changes
+    are found as with the aligned pair, and result.json says what was applied."""
+    from pipeline import detect_changes
+    from pipeline.io import load_scan
+    from pipeline.metrics import score_objects
+    from pipeline.pipeline import transform_scan
+    from pipeline.synth import write_pair
+    write_pair(make_pair(0, SynthConfig()), tmp_path / "pair")
+    d = tmp_path / "pair"
+    true = _rigid(90.0, [1.5, 2.0, 0.0])
+    res = transform_scan(load_scan(d / "rescan.ply"), np.linalg.inv(true))
+    result = detect_changes(load_scan(d / "reference.ply"), res, poses=d / "poses.json")
+    out = result.write(tmp_path / "out")
+    info = result.to_dict()["inputs"]
+    assert info["alignment"]["mode"] == "auto" and info["alignment"]["method"] != "identity"
+    t_err, r_err = _error(np.array(info["alignment"]["matrix"]), true, result.reference_points)
+    assert t_err < 0.02 and r_err < 0.5
+    assert info["up"]["axis"] == "+z"
+    assert "alignment" in result.timings_s
+    for s in score_objects(out, d / "ground_truth"):
+        assert s.iou > 0.5 and s.predicted_change == s.change, s
