@@ -6,7 +6,7 @@ OCM   := $(VENV)/bin/ocm
 SAMPLE ?= sample
 OUT   ?= out/demo
 
-.PHONY: install install-cutpursuit demo demo-cli test test-fast bench bench-speed bench-quick bench-full bench-dgcnn serve clean
+.PHONY: install install-cutpursuit demo demo-cli test test-fast bench bench-speed bench-quick bench-full bench-dgcnn bench-real bench-real-quick serve clean
 
 install: $(VENV)/.installed
 
@@ -59,6 +59,22 @@ bench-full: install
 	@mkdir -p var/bench
 	nice $(OCM) bench --suite full --format table --write bench/RESULTS.md --save-json var/bench/full.json \
 	  --out var/bench/results
+
+# the real-scan suite (issue 10; pipeline/realscan.py): cases built from ../shared/data into
+# var/bench-cache; real-quick = 12 of its pairs. bench-real runs two shards in parallel (logs in
+# var/bench/real-K.log), merges them and writes the real section of bench/RESULTS.md
+bench-real-quick: install
+	nice $(OCM) bench --suite real-quick --format table
+
+bench-real: install
+	@mkdir -p var/bench
+	@nice $(OCM) bench --suite real --shard 0/2 --format table --save-json var/bench/real-0.json \
+	  --out var/bench/results-real > var/bench/real-0.txt 2> var/bench/real-0.log & p0=$$!; \
+	nice $(OCM) bench --suite real --shard 1/2 --format table --save-json var/bench/real-1.json \
+	  --out var/bench/results-real > var/bench/real-1.txt 2> var/bench/real-1.log & p1=$$!; \
+	wait $$p0 && wait $$p1 || { echo "bench-real: a shard failed (var/bench/real-*.log)"; exit 1; }
+	$(OCM) bench --suite real --merge var/bench/real-0.json var/bench/real-1.json --format table \
+	  --write bench/RESULTS.md --save-json var/bench/real.json
 
 # the descriptor comparison (issue 4): `ours` with DGCNN descriptors on the same pairs, merged
 # with the FPFH run into bench/RESULTS.md (its "Descriptors" table); needs the weights

@@ -1,7 +1,7 @@
 """The benchmark: suites of seeded synthetic pairs (and semi-real cases when
 ``../shared/data`` is present), every method on every pair, one method x metric table.
 
-    ocm bench --suite quick|full [--methods ours palazzolo ...] [--format table|json|markdown]
+    ocm bench --suite quick|full|real|real-quick [--methods ours palazzolo ...] [--format table|json|markdown]
 
 A *case* is a named scenario with its :class:`~pipeline.synth.SynthConfig` and a seed.
 ``quick`` has 6 pairs, ``full`` 34 (every scenario of issue 3). Each pair is generated
@@ -10,6 +10,10 @@ into a cache folder once, all methods run on it through
 ``seconds`` are the stages it needs, as if run alone), and each result is scored with
 :func:`pipeline.metrics.evaluate_pair`. Suite figures are :func:`pipeline.metrics.aggregate`
 over the pairs (object sides pooled; discovery_cc, recall, precision averaged per pair).
+
+``real`` (and its 12-pair subset ``real-quick``) are the real-scan cases of
+:mod:`pipeline.realscan`, built from ``../shared/data`` into the same cache at run time; when
+the data is absent they are skipped and the report says so.
 """
 
 from __future__ import annotations
@@ -36,10 +40,12 @@ class Case:
     scenario: str
     seed: int
     synth: dict = field(default_factory=dict)
-    kind: str = "synthetic"          # "synthetic" or "semi-real"
+    kind: str = "synthetic"          # "synthetic", "semi-real" or "real" (synth = {"room": ...})
 
     @property
     def name(self) -> str:
+        if self.kind == "real":
+            return f"real-{self.scenario}-{self.synth['room'].replace(':', '-')}-{self.seed}"
         return f"{self.scenario}-{self.seed}"
 
 
@@ -82,12 +88,47 @@ def quick_suite() -> list[Case]:
     return out
 
 
+def real_suite() -> list[Case]:
+    """The real-scan suite (:func:`pipeline.realscan.suite_plan`)."""
+    from .realscan import suite_plan
+    return [Case(scen, seed, {"room": room}, "real") for scen, room, seed in suite_plan()]
+
+
+def real_quick_suite() -> list[Case]:
+    """About one real-scan pair per scenario over several rooms (a subset of ``real``)."""
+    from .realscan import quick_plan
+    return [Case(scen, seed, {"room": room}, "real") for scen, room, seed in quick_plan()]
+
+
 SUITES: dict[str, Callable[[], list[Case]]] = {"quick": quick_suite, "full": full_suite,
-                                               "semi-real": lambda: []}   # the semi-real cases alone
+                                               "semi-real": lambda: [],   # the semi-real cases alone
+                                               "real": real_suite, "real-quick": real_quick_suite}
 
 
-def prepare_case(case: Case, cache: Path) -> Path:
+def prepare_real_case(case: Case, cache: Path, data_root: str | Path | None = None) -> Path:
+    """A real-scan case's folder, built once from the shared data (:func:`pipeline.realscan.build_case`);
+    raises :class:`pipeline.realscan.DataAbsent` / ``BuildError``."""
+    import shutil
+    from .realscan import BUILD_VERSION, build_case
+    from .semireal import default_data_root
+    folder = cache / case.name
+    stamp = folder / "case.json"
+    want = {"seed": case.seed, "scenario": case.scenario, "room": case.synth["room"], "version": BUILD_VERSION}
+    if stamp.is_file() and (folder / "ground_truth" / "result.json").is_file():
+        if {k: v for k, v in json.loads(stamp.read_text()).items() if k in want} == want:
+            return folder
+    if folder.exists():
+        shutil.rmtree(folder)
+    root = Path(data_root) if data_root else default_data_root()
+    info = build_case(root, case.scenario, case.synth["room"], case.seed, folder)
+    stamp.write_text(json.dumps({**want, "build": info}, indent=1, default=float))
+    return folder
+
+
+def prepare_case(case: Case, cache: Path, data_root: str | Path | None = None) -> Path:
     """The pair's folder (reference.ply, rescan.ply, poses.json, ground_truth/), made once."""
+    if case.kind == "real":
+        return prepare_real_case(case, cache, data_root)
     from .synth import SynthConfig, make_pair, write_pair
     folder = cache / case.name
     stamp = folder / "case.json"
@@ -108,7 +149,6 @@ def run_case(folder: Path, methods: list[str], out_root: Path | None = None, con
     results = run_methods(folder / "reference.ply", folder / "rescan.ply", methods,
                           poses=poses if poses.is_file() else None, config=config,
                           gt_transforms=gt / "result.json")
-    truth = load_objects(gt)
     out = {}
     for m, r in results.items():
         if out_root is not None:
@@ -119,9 +159,22 @@ def run_case(folder: Path, methods: list[str], out_root: Path | None = None, con
             with tempfile.TemporaryDirectory() as tmp:
                 r.write(tmp)
                 pred = load_objects(tmp)
-        out[m] = {"eval": evaluate_pair(pred, truth), "seconds": float(r.timings_s["total"]),
+        out[m] = {"eval": evaluate_case(pred, gt), "seconds": float(r.timings_s["total"]),
                   **descriptor_cost(r.timings_s, r.inputs)}
     return out
+
+
+def evaluate_case(pred: list, gt_dir: Path) -> dict:
+    """The evaluation of predicted objects against a case's ground_truth folder: on structure
+    (:func:`pipeline.metrics.evaluate_structure_pair`) when it holds ``structure_reference.ply``
+    (a real revisit without change labels), else :func:`pipeline.metrics.evaluate_pair`."""
+    gt_dir = Path(gt_dir)
+    if (gt_dir / "structure_reference.ply").is_file():
+        from .io import read_points_ply
+        from .metrics import evaluate_structure_pair
+        return evaluate_structure_pair(pred, read_points_ply(gt_dir / "structure_reference.ply"),
+                                       read_points_ply(gt_dir / "structure_rescan.ply"))
+    return evaluate_pair(pred, load_objects(gt_dir))
 
 
 def descriptor_cost(timings_s: dict, inputs: dict) -> dict:
@@ -148,10 +201,20 @@ def run_suite(suite: str, methods: list[str] | None = None, cache: str | Path | 
     cache.mkdir(parents=True, exist_ok=True)
     out_root = Path(out_root) if out_root else None
     cases = [c for i, c in enumerate(SUITES[suite]()) if i % shard[1] == shard[0]]   # shard k of n
-    per_case, failed = [], []
+    per_case, failed, absent = [], [], []
     for i, case in enumerate(cases):
         t0 = time.perf_counter()
-        folder = prepare_case(case, cache)
+        try:
+            folder = prepare_case(case, cache, data_root)
+        except Exception as exc:   # a real case whose data is absent or does not give the case
+            from .realscan import DataAbsent
+            if isinstance(exc, DataAbsent):
+                absent.append(str(exc))
+            else:
+                failed.append(f"{case.name}: not built: {type(exc).__name__}: {exc}")
+            if log:
+                log(f"[{i + 1}/{len(cases)}] {case.name}: skipped: {type(exc).__name__}: {exc}")
+            continue
         try:
             res = _label(run_case(folder, methods, out_root, cfg), cfg.descriptor.name)
         except Exception as exc:  # one broken pair is reported, the suite goes on
@@ -159,14 +222,17 @@ def run_suite(suite: str, methods: list[str] | None = None, cache: str | Path | 
                 log(f"[{i + 1}/{len(cases)}] {case.name}: FAILED {type(exc).__name__}: {exc}")
             failed.append(f"{case.name}: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
             continue
-        per_case.append({"case": case.name, "scenario": case.scenario, "kind": case.kind, "results": res})
+        per_case.append({"case": case.name, "scenario": case.scenario, "kind": case.kind, "results": res,
+                         **({"room": case.synth["room"]} if case.kind == "real" else {})})
         if log:
-            o = res.get("ours") or next(iter(res.values()))
             log(f"[{i + 1}/{len(cases)}] {case.name}: {time.perf_counter() - t0:.0f} s; "
                 + ", ".join(f"{m} disc {_f(r['eval']['discovery'])} iou {_f(r['eval']['mean_iou'])} "
-                            f"fp {r['eval']['fp_objects']}" for m, r in res.items()))
+                            f"fp {r['eval']['fp_objects']}" + _struct(r['eval']) for m, r in res.items()))
     semi = None
-    if semi_real:
+    if absent:   # the real suites: say clearly that (and why) pairs were not run
+        semi = {"cases": [], "note": f"real-scan cases skipped ({len(absent)} of {len(cases)}): the shared data is "
+                                     f"absent: {'; '.join(sorted(set(absent)))}"}
+    elif semi_real and not suite.startswith("real"):   # the real suites hold their own semi-real cases
         from .semireal import semi_real_cases
         semi = semi_real_cases(methods, data_root, cache, out_root, log, cfg)
         for c in semi.get("cases", []):
@@ -186,6 +252,11 @@ def variant(method: str, descriptor: str) -> str:
 
 def _label(results: dict, descriptor: str) -> dict:
     return {variant(m, descriptor): r for m, r in results.items()}
+
+
+def _struct(e: dict) -> str:
+    v = e.get("structure_share")
+    return "" if v is None else f" struct {100 * v:.2f}%"
 
 
 def _f(v) -> str:
@@ -219,13 +290,13 @@ def scenario_rows(per_case: list[dict], methods: list[str]) -> list[dict]:
 
 JSON_KEYS = ("method", "suite", "mean_iou", "discovery", "discovery_cc", "recall", "precision", "fp_objects",
              "seconds", "transform_recall_10cm_10deg", "transform_recall_20cm_20deg", "median_translation_error_m",
-             "median_rotation_error_deg", "descriptor_s_per_100k")
+             "median_rotation_error_deg", "descriptor_s_per_100k", "structure_share")
 TABLE_COLUMNS = [("method", "method"), ("suite", "suite"), ("mean_iou", "mIoU"), ("discovery", "disc"), ("discovery_cc", "disc_cc"),
                  ("recall", "recall"), ("precision", "prec"), ("accuracy", "acc@1cm"), ("completeness", "comp@1cm"),
                  ("transform_recall_10cm_10deg", "T@10"), ("transform_recall_20cm_20deg", "T@20"),
                  ("median_translation_error_m", "t_err m"), ("median_rotation_error_deg", "r_err deg"),
                  ("type_accuracy", "type"), ("fp_objects", "fp/pair"), ("nochange_false_volume_m3", "nc fp m3"),
-                 ("nochange_clean_share", "nc clean"), ("seconds", "s/pair"),
+                 ("nochange_clean_share", "nc clean"), ("structure_share", "struct in"), ("seconds", "s/pair"),
                  ("descriptor_s_per_100k", "desc s/100k")]
 
 
@@ -238,6 +309,8 @@ def _cell(v, key) -> str:
         return f"{v:.1f}"
     if key in ("median_translation_error_m", "nochange_false_volume_m3"):
         return f"{v:.3f}"
+    if key == "structure_share":
+        return f"{100 * v:.2f}%"
     return f"{v:.2f}" if isinstance(v, float) else str(v)
 
 
@@ -278,9 +351,74 @@ def commit() -> str:
         return "unknown"
 
 
-def results_markdown(report: dict) -> str:
-    """bench/RESULTS.md: date, machine, commit, the suite table, per-scenario tables, semi-real rows."""
+REAL_BEGIN, REAL_END = "<!-- real-suite:begin -->", "<!-- real-suite:end -->"
+
+
+def real_section(report: dict) -> str:
+    """The ``real`` section of bench/RESULTS.md (suites ``real`` / ``real-quick``): header, the
+    table over all pairs (pairs scored on structure only count for ``struct in`` alone), one
+    table per scenario (every method), skipped and failed pairs."""
     from datetime import datetime, timezone
+    from .realscan import room_of
+    cases = report["cases"]
+    rooms = sorted({room_of(c["room"]) for c in cases if c.get("room")})
+    lines = [REAL_BEGIN, f"## Real scans: suite `{report['suite']}`", "",
+             f"- date: {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
+             f"- machine: {machine()}", f"- commit: {commit()}",
+             f"- pairs: {len(cases)} ({len(rooms)} rooms); methods: {', '.join(report['methods'])}",
+             f"- command: `ocm bench --suite {report['suite']} --format markdown` (`make bench-real`: two shards, "
+             "merged)",
+             *[f"- {line}" for line in report.get("notes", [])], "",
+             "Cases are built from the real scans in `../shared/data` (ScanNet, 3RScan, 7-Scenes) at run time, "
+             "as `pipeline/realscan.py` describes: furniture moved / turned / slid / removed / added by its "
+             "instance labels, the floor filled where it stood, and the rescan a new resampling of the surface "
+             "with 3-8 mm noise, holes, 10-25 % unscanned and a 0.2-0.5 deg / 1-2 cm misalignment (the ground "
+             "truth is without it). `kitchen-no-change` is a real TSDF-fused revisit of one kitchen (partly "
+             "overlapping frame ranges). `revisit` pairs are real ScanNet revisits (furniture really moved, no "
+             "labels), aligned once: scored ONLY on structure (`struct in` = share of wall/floor/ceiling points "
+             "within 2 cm of a reported object; target <= 1 %).", ""]
+    semi = report.get("semi_real") or {}
+    if semi.get("note"):
+        lines += [semi["note"], ""]
+    if not cases:
+        return "\n".join(lines + ["No pair ran.", "", REAL_END]) + "\n"
+    lines += ["### All pairs", "", format_rows(summary_rows(cases, report["methods"], report["suite"]), "markdown"), ""]
+    if report.get("failed"):
+        lines += [f"Failed pairs (left out of the figures): {'; '.join(report['failed'])}", ""]
+    lines += ["### Per scenario", ""]
+    for row_group in _group(scenario_rows(cases, report["methods"])):
+        n = sum(1 for c in cases if c["scenario"] == row_group[0]["suite"])
+        lines += [format_rows(row_group, "markdown", f"{row_group[0]['suite']} ({n} pairs)"), ""]
+    return "\n".join(lines + [REAL_END]) + "\n"
+
+
+def write_results(path: str | Path, report: dict) -> None:
+    """Write the markdown report to ``path``: a real suite replaces (or appends) the file's real
+    section and keeps the rest; another suite rewrites the file but keeps its real section."""
+    path = Path(path)
+    old = path.read_text() if path.is_file() else ""
+    b, e = old.find(REAL_BEGIN), old.find(REAL_END)
+    has_real = b >= 0 and e > b
+    if report["suite"].startswith("real"):
+        section = real_section(report)
+        if has_real:
+            text = old[:b] + section.rstrip("\n") + old[e + len(REAL_END):]
+        else:
+            text = old.rstrip("\n") + ("\n\n" if old else "") + section
+    else:
+        text = results_markdown(report)
+        if has_real:
+            text = text.rstrip("\n") + "\n\n" + old[b:e + len(REAL_END)] + "\n"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+
+
+def results_markdown(report: dict) -> str:
+    """bench/RESULTS.md: date, machine, commit, the suite table, per-scenario tables, semi-real rows
+    (for the real suites: :func:`real_section`)."""
+    from datetime import datetime, timezone
+    if report["suite"].startswith("real"):
+        return real_section(report)
     lines = [f"# Benchmark results: suite `{report['suite']}`", "",
              f"- date: {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
              f"- machine: {machine()}", f"- commit: {commit()}",
@@ -366,14 +504,14 @@ def report_from_results(suite: str, out_root: str | Path, cache: str | Path, met
         if not gt.is_dir() or not all((d / "result.json").is_file() for d in dirs.values()):
             missing.append(case.name)
             continue
-        truth = load_objects(gt)
         res = {}
         for m, d in dirs.items():
             rj = _json.loads((d / "result.json").read_text())
             name = variant(m, rj.get("config", {}).get("descriptor", {}).get("name", DEFAULT_DESCRIPTOR))
-            res[name] = {"eval": evaluate_pair(load_objects(d), truth), "seconds": float(rj["timings_s"]["total"]),
+            res[name] = {"eval": evaluate_case(load_objects(d), gt), "seconds": float(rj["timings_s"]["total"]),
                          **descriptor_cost(rj["timings_s"], rj.get("inputs", {}))}
-        per_case.append({"case": case.name, "scenario": case.scenario, "kind": case.kind, "results": res})
+        per_case.append({"case": case.name, "scenario": case.scenario, "kind": case.kind, "results": res,
+                         **({"room": case.synth["room"]} if case.kind == "real" else {})})
     failed = [f"{n}: not run" for n in missing]
     methods = list(dict.fromkeys(m for c in per_case for m in c["results"])) or methods
     return {"suite": suite, "methods": methods, "cases": per_case, "failed": failed,

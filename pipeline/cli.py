@@ -207,9 +207,9 @@ def _cmd_bench(args) -> int:
         if args.format == "table" and semi.get("note"):
             text += "\n" + semi["note"]
     print(text)
-    if args.write:
-        Path(args.write).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.write).write_text(results_markdown(report))
+    if args.write:   # a real suite replaces only the file's real section
+        from .bench import write_results
+        write_results(args.write, report)
     if args.save_json:
         Path(args.save_json).write_text(json.dumps(report, indent=1, default=float))
     return 0
@@ -279,8 +279,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=_cmd_eval)
     b = sub.add_parser("bench", help="run a benchmark suite: every method on seeded synthetic pairs")
-    b.add_argument("--suite", choices=["quick", "full", "semi-real"], default="quick",
-                   help="quick: 6 synthetic pairs, full: 34; both add the semi-real cases; semi-real: those alone")
+    b.add_argument("--suite", choices=["quick", "full", "semi-real", "real", "real-quick"], default="quick",
+                   help="quick: 6 synthetic pairs, full: 34; both add the semi-real cases; semi-real: those alone; "
+                   "real: the real-scan suite built from ../shared/data (pipeline/realscan.py), "
+                   "real-quick: 12 of its pairs")
     b.add_argument("--methods", nargs="+", help="methods to run (default: all)")
     b.add_argument("--descriptor", choices=["fpfh", "dgcnn"],
                    help="override descriptor.name; a non-default descriptor names its rows METHOD+DESCRIPTOR "

@@ -298,6 +298,47 @@ def evaluate_pair(pred: list[EvalObject], truth: list[EvalObject], voxel: float 
     return out
 
 
+STRUCTURE_TOLERANCE = 0.02
+
+
+def structure_counts(pred: list[EvalObject], structure_reference: np.ndarray, structure_rescan: np.ndarray,
+                     tolerance: float = STRUCTURE_TOLERANCE) -> dict:
+    """How many building points end up inside reported objects (for pairs scored on structure
+    only, e.g. real revisits without change labels).
+
+    Parameters
+    ----------
+    pred : the predicted objects (points per side, reference frame, m).
+    structure_reference, structure_rescan : (N, 3), (M, 3) m, the NYU40 wall / floor / ceiling
+        points of each scan.
+    tolerance : m; a structure point within it of a reported object's point (same side) is inside.
+
+    Returns
+    -------
+    {"structure_only": True, "structure_points": N + M, "structure_inside": count inside}
+    """
+    inside = 0
+    for side, pts in (("reference", structure_reference), ("rescan", structure_rescan)):
+        objs = [o.side(side) for o in pred if o.side(side) is not None]
+        if len(pts) and objs:
+            d, _ = cKDTree(np.concatenate(objs)).query(pts, distance_upper_bound=tolerance)
+            inside += int(np.isfinite(d).sum())
+    return {"structure_only": True, "structure_points": int(len(structure_reference) + len(structure_rescan)),
+            "structure_inside": inside}
+
+
+def evaluate_structure_pair(pred: list[EvalObject], structure_reference: np.ndarray, structure_rescan: np.ndarray,
+                            tolerance: float = STRUCTURE_TOLERANCE) -> dict:
+    """The evaluation of a pair scored on structure only (no object truth): ``structure_share``
+    (see :func:`structure_counts`), the other metrics None; :func:`aggregate` leaves such pairs
+    out of every other figure."""
+    counts = structure_counts(pred, structure_reference, structure_rescan, tolerance)
+    counts["predicted"] = len(pred)
+    out = _metrics_from_counts([counts])
+    out.update({"sides": [], "objects": [], "counts": counts})
+    return out
+
+
 def _median(v):
     return float(np.median(v)) if len(v) else None
 
@@ -305,7 +346,10 @@ def _median(v):
 def _metrics_from_counts(pairs: list[dict], false_volume_limit: float = 0.02) -> dict:
     """Suite metrics from per-pair counts. Object-side metrics pool all sides of all pairs;
     discovery_cc, recall and precision are per-pair values averaged over pairs with change
-    (the paper averages per scan); false objects are per pair."""
+    (the paper averages per scan); false objects are per pair. Pairs scored on structure only
+    (``structure_only``) count for ``structure_share`` (pooled points) alone."""
+    structure = [c for c in pairs if "structure_points" in c]
+    pairs = [c for c in pairs if not c.get("structure_only")]
     with_gt = [c for c in pairs if c["objects"] > 0]
     nochange = [c for c in pairs if c["objects"] == 0]
     n_sides = sum(c["sides"] for c in pairs)
@@ -343,6 +387,9 @@ def _metrics_from_counts(pairs: list[dict], false_volume_limit: float = 0.02) ->
                                             for c in nochange])
     else:
         out["nochange_false_objects"] = out["nochange_false_volume_m3"] = out["nochange_clean_share"] = None
+    n_struct = sum(c["structure_points"] for c in structure)
+    out["structure_pairs"] = len(structure)
+    out["structure_share"] = sum(c["structure_inside"] for c in structure) / n_struct if n_struct else None
     return out
 
 
@@ -375,4 +422,5 @@ METRIC_NAMES = {
     "nochange_false_objects": "no-change pairs: false objects per pair",
     "nochange_false_volume_m3": "no-change pairs: false volume per pair (m^3)",
     "nochange_clean_share": "no-change pairs: share with no false object > 0.02 m^3",
+    "structure_share": "structure-scored pairs: share of wall/floor/ceiling points within 2 cm of an object",
 }

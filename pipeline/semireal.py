@@ -49,8 +49,10 @@ def _side(path_rel: str, pts: np.ndarray) -> dict:
             "bbox_min": pts.min(0).tolist(), "bbox_max": pts.max(0).tolist()}
 
 
-def _floor_fill(footprint_xy: np.ndarray, floor_z: float, spacing: float, cell: float = 0.05) -> np.ndarray:
-    """Grid points (spacing) on z = floor_z covering the 5 cm cells the footprint occupies."""
+def floor_fill(footprint_xy: np.ndarray, floor_z: float, spacing: float, cell: float = 0.05) -> np.ndarray:
+    """(M, 3) grid points (``spacing`` m apart) on z = ``floor_z`` (m) covering the ``cell`` (m)
+    cells that the (N, 2) xy footprint (m) occupies: the floor where an object stood. Shared by
+    these cases and the real-scan suite (:mod:`pipeline.realscan`)."""
     cells = np.unique(np.floor(footprint_xy / cell).astype(np.int64), axis=0)
     n = max(1, int(round(cell / spacing)))
     offs = (np.stack(np.meshgrid(np.arange(n), np.arange(n), indexing="ij"), -1).reshape(-1, 2) + 0.5) * (cell / n)
@@ -58,22 +60,31 @@ def _floor_fill(footprint_xy: np.ndarray, floor_z: float, spacing: float, cell: 
     return np.c_[xy, np.full(len(xy), floor_z)]
 
 
-def build_3rscan_case(npy: Path, folder: Path, seed: int = 0) -> Path | None:
-    """The edited sub-scan pair (see module docstring); None when no suitable objects."""
-    from .io import point_spacing
-    from .synth import _write_points_ply
+def load_subscan(npy: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A 3RScan sub-scan: points (N, 3) m, colours (N, 3) in [0, 1] (instance colours),
+    objectId (N,) and NYU40 class (N,). Points more than 10 cm below the floor (NYU40 2; its
+    median height) are dropped: reconstruction artefacts (scene 1 has some 1.5 m down), and
+    generated views stand 1.5 m above the lowest point."""
     a = np.load(npy)
     pts = np.stack([a["x"], a["y"], a["z"]], 1).astype(np.float64)
     col = np.stack([a["red"], a["green"], a["blue"]], 1) / 255.0
     oid, nyu = a["objectId"].astype(np.int64), a["NYU40"].astype(np.int64)
     floor = nyu == 2
+    if floor.sum() >= 50:
+        ok = pts[:, 2] >= float(np.median(pts[floor, 2])) - 0.1
+        pts, col, oid, nyu = pts[ok], col[ok], oid[ok], nyu[ok]
+    return pts, col, oid, nyu
+
+
+def build_3rscan_case(npy: Path, folder: Path, seed: int = 0) -> Path | None:
+    """The edited sub-scan pair (see module docstring); None when no suitable objects."""
+    from .io import point_spacing
+    from .synth import _write_points_ply
+    pts, col, oid, nyu = load_subscan(npy)
+    floor = nyu == 2
     if floor.sum() < 50:
         return None
     floor_z = float(np.median(pts[floor, 2]))
-    # points more than 10 cm below the floor are reconstruction artefacts (scene 1 has some 1.5 m
-    # down); generated views stand 1.5 m above the lowest point, so they go
-    ok = pts[:, 2] >= floor_z - 0.1
-    pts, col, oid, nyu, floor = pts[ok], col[ok], oid[ok], nyu[ok], floor[ok]
     floor_col = col[floor].mean(0)
     spacing = point_spacing(pts)
     cands = []
@@ -112,7 +123,7 @@ def build_3rscan_case(npy: Path, folder: Path, seed: int = 0) -> Path | None:
         return None
     rem = oid == removed_id
     keep = ~mm & ~rem
-    fill = np.concatenate([_floor_fill(pts[rem][:, :2], floor_z, spacing), _floor_fill(obj[:, :2], floor_z, spacing)])
+    fill = np.concatenate([floor_fill(pts[rem][:, :2], floor_z, spacing), floor_fill(obj[:, :2], floor_z, spacing)])
     # fill only where the floor has no point yet (it was under the object, never seen)
     fill = fill[floor_xy.query(fill[:, :2])[0] > spacing]
     moved = obj @ T[:3, :3].T + T[:3, 3]
@@ -159,13 +170,21 @@ def fuse_frames(root: Path, frames: list[int], voxel: float = 0.02, trunc: float
     return mesh
 
 
-def build_kitchen_case(root: Path, folder: Path) -> Path | None:
+def build_kitchen_case(root: Path, folder: Path, ranges=None, step: int = 4) -> Path | None:
+    """The kitchen no-change pair. ``ranges`` None: two disjoint interleaved frame subsets (every
+    4th frame from 0 and from 2); ``((a0, a1), (b0, b1))``: every ``step``-th frame of two ranges
+    given as shares of the sequence (e.g. 0-0.6 and 0.4-1.0: partly overlapping coverage, as in a
+    real revisit)."""
     import open3d as o3d
     frames = _kitchen_frames(root)
     if len(frames) < 16:
         return None
-    a = [f for k, f in enumerate(frames) if k % 4 == 0]
-    b = [f for k, f in enumerate(frames) if k % 4 == 2]
+    if ranges is None:
+        a = [f for k, f in enumerate(frames) if k % 4 == 0]
+        b = [f for k, f in enumerate(frames) if k % 4 == 2]
+    else:
+        n = len(frames)
+        a, b = ([f for k, f in enumerate(frames) if lo * n <= k < hi * n and k % step == 0] for lo, hi in ranges)
     folder.mkdir(parents=True, exist_ok=True)
     for name, sub in (("reference.ply", a), ("rescan.ply", b)):
         mesh = fuse_frames(root, sub)
