@@ -14,6 +14,12 @@
 - ``ransac-inliers``: the scan points within ``radius`` of the (thinned) points supporting the
   iterative RANSAC's transforms are changed; objects by ``extract_objects`` with those transforms.
 - ``gt-transforms``: ours with the ground-truth transforms (``pipeline/pipeline.py``).
+- ``c2c``: the practitioner's peer, as CloudCompare's cloud-to-cloud distance: the points of
+  each scan whose nearest point in the other scan is farther than ``distance`` (5 cm) are
+  changed; each side's changed points are split by Euclidean clustering (connected components
+  of the graph linking points closer than ``tolerance``, at least twice the scan's spacing)
+  and clusters of fewer than ``min_points`` points are dropped; each reference-side cluster is
+  ``removed``, each rescan-side cluster ``added``. No moves, no transforms, no rendering.
 """
 
 from __future__ import annotations
@@ -25,6 +31,62 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .scan import Scan
+
+
+@dataclass(frozen=True)
+class C2CConfig:
+    distance: float = 0.05       # m, the cloud-to-cloud distance above which a point is changed
+    tolerance: float = 0.07      # m, Euclidean clustering's link distance (at least 2 x the spacing)
+    min_points: int = 30         # smaller clusters are noise
+
+
+def c2c_changed(points: np.ndarray, other: np.ndarray, distance: float) -> np.ndarray:
+    """(N,) bool: the (N, 3) points (m) whose nearest point of the (M, 3) ``other`` cloud is
+    farther than ``distance`` (m); all of them when ``other`` is empty."""
+    if len(other) == 0:
+        return np.ones(len(points), dtype=bool)
+    d, _ = cKDTree(other).query(points, distance_upper_bound=distance)
+    return ~np.isfinite(d)
+
+
+def euclidean_clusters(points: np.ndarray, tolerance: float, min_points: int) -> np.ndarray:
+    """(N,) cluster id of each (N, 3) point (m), -1 for clusters of fewer than ``min_points``:
+    connected components of the graph linking points closer than ``tolerance`` (m); ids 0, 1, ...
+    by decreasing size."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    n = len(points)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    pairs = cKDTree(points).query_pairs(tolerance, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, comp = connected_components(graph, directed=False)
+    sizes = np.bincount(comp)
+    order = np.argsort(-sizes, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    out = rank[comp]
+    out[sizes[comp] < min_points] = -1
+    return out
+
+
+def c2c_objects(reference: Scan, rescan: Scan, config: C2CConfig | None = None) -> list:
+    """The c2c baseline's objects (:class:`pipeline.objects.ChangedObject`, ids 0, 1, ...): one
+    ``removed`` object per reference-side cluster, one ``added`` per rescan-side cluster, score
+    1 (see the module docstring)."""
+    from .objects import ChangedObject, ObjectSide
+    config = config or C2CConfig()
+    out = []
+    for side, scan, other in (("reference", reference, rescan), ("rescan", rescan, reference)):
+        changed = np.flatnonzero(c2c_changed(scan.points, other.points, config.distance))
+        tol = max(config.tolerance, 2.0 * scan.spacing)
+        labels = euclidean_clusters(scan.points[changed], tol, config.min_points)
+        for k in range(int(labels.max(initial=-1)) + 1):
+            idx = changed[labels == k]
+            s = ObjectSide(scan.points[idx], None if scan.colors is None else scan.colors[idx], idx)
+            out.append(ChangedObject(len(out), "removed" if side == "reference" else "added", 1.0, None,
+                                     s if side == "reference" else None, s if side == "rescan" else None))
+    return out
 
 
 @dataclass(frozen=True)

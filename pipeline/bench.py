@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Callable
 
 from .metrics import aggregate, evaluate_pair, load_objects
-from .pipeline import METHODS
+from .pipeline import DEFAULT_METHODS, METHODS
 
 BENCH_VIEWS = 48       # poses per synthetic pair (the synth default is 80): a bench pair in about a minute
 
@@ -185,6 +185,14 @@ def descriptor_cost(timings_s: dict, inputs: dict) -> dict:
     return {"descriptor_seconds": float(timings_s["descriptors"]), "described_points": int(d["points"])}
 
 
+def default_methods(suite: str) -> list[str]:
+    """The methods a suite runs unless told: every method on the synthetic suites (c2c included);
+    on the real suites ``ours``, ``palazzolo``, ``taneja`` and ``c2c`` (:data:`pipeline.pipeline.DEFAULT_METHODS`;
+    ``gt-transforms`` and ``ransac-inliers`` on request), so that ``make bench-real`` stays within
+    about 40 minutes on two cores."""
+    return list(DEFAULT_METHODS if suite.startswith("real") else METHODS)
+
+
 def run_suite(suite: str, methods: list[str] | None = None, cache: str | Path | None = None,
               out_root: str | Path | None = None, log: Callable[[str], None] | None = None,
               semi_real: bool = True, data_root: str | Path | None = None, shard: tuple[int, int] = (0, 1),
@@ -196,7 +204,7 @@ def run_suite(suite: str, methods: list[str] | None = None, cache: str | Path | 
     """
     from .pipeline import _as_config
     cfg = _as_config(config)
-    methods = list(methods or METHODS)
+    methods = list(methods or default_methods(suite))
     cache = Path(cache or os.environ.get("OCM_BENCH_CACHE", "var/bench-cache"))
     cache.mkdir(parents=True, exist_ok=True)
     out_root = Path(out_root) if out_root else None
@@ -495,7 +503,7 @@ def report_from_results(suite: str, out_root: str | Path, cache: str | Path, met
     """A report rebuilt from the result folders a run kept (``--out``): every pair of the suite
     whose methods all have a result.json there (a run that was stopped still gives figures)."""
     import json as _json
-    methods = list(methods or METHODS)
+    methods = list(methods or default_methods(suite))
     out_root, cache = Path(out_root), Path(cache)
     per_case, missing = [], []
     for case in SUITES[suite]():

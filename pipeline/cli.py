@@ -256,7 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override alignment.mode: auto (default; keep the pose when the scans agree, else a "
                    "global search, then robust refinement), refine (only the refinement), off")
     d.add_argument("--method", default="ours",
-                   choices=["ours", "palazzolo", "taneja", "ransac-inliers", "gt-transforms"],
+                   choices=["ours", "palazzolo", "taneja", "c2c", "ransac-inliers", "gt-transforms"],
                    help="ours (default) or a baseline of the paper (see pipeline/baselines.py)")
     d.add_argument("--gt-transforms", help="for --method gt-transforms: the ground-truth result.json")
     d.add_argument("--out", required=True, help="result folder")
@@ -283,7 +283,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="quick: 6 synthetic pairs, full: 34; both add the semi-real cases; semi-real: those alone; "
                    "real: the real-scan suite built from ../shared/data (pipeline/realscan.py), "
                    "real-quick: 12 of its pairs")
-    b.add_argument("--methods", nargs="+", help="methods to run (default: all)")
+    b.add_argument("--methods", nargs="+", help="methods to run (default: all on the synthetic suites; "
+                   "ours palazzolo taneja c2c on the real suites)")
     b.add_argument("--descriptor", choices=["fpfh", "dgcnn"],
                    help="override descriptor.name; a non-default descriptor names its rows METHOD+DESCRIPTOR "
                    "(merge with an FPFH run for the descriptor table)")

@@ -42,7 +42,7 @@ ProgressFn = Callable[[str, float], None]
 # share of the run each stage takes (for the overall fraction)
 STAGES = {"load": 0.05, "alignment": 0.03, "views": 0.02, "render": 0.22, "detect": 0.08, "supervoxels": 0.15,
           "descriptors": 0.15, "registration": 0.08, "optimization": 0.1, "objects": 0.12,
-          "taneja": 0.1, "ransac-inliers": 0.02}
+          "taneja": 0.1, "ransac-inliers": 0.02, "c2c": 0.1}
 
 
 class _Progress:
@@ -141,7 +141,9 @@ def _as_config(config) -> PipelineConfig:
     raise TypeError(f"config must be a PipelineConfig, dict or path, not {type(config).__name__}")
 
 
-METHODS = ("ours", "palazzolo", "taneja", "ransac-inliers", "gt-transforms")
+METHODS = ("ours", "palazzolo", "taneja", "c2c", "ransac-inliers", "gt-transforms")
+# what `ocm bench` runs on every pair unless told (gt-transforms and ransac-inliers on request)
+DEFAULT_METHODS = ("ours", "palazzolo", "taneja", "c2c")
 
 
 def load_gt_transforms(source) -> list[np.ndarray]:
@@ -343,6 +345,9 @@ class _Run:
     def method(self, name: str, gt_transforms=None) -> tuple[list, list[RigidTransform], dict, list[str]]:
         """(objects, transforms, match stats, stages used) of one method."""
         from . import baselines
+        if name == "c2c":   # cloud to cloud: no rendering, no step 1
+            objs = self._once("c2c", lambda: baselines.c2c_objects(self.ref, self.res))
+            return objs, [], {}, ["c2c"]
         initial = self.initial()
         stats: dict = {}
         if name == "palazzolo":
@@ -393,7 +398,8 @@ def run_methods(reference: str | Path | Scan, rescan: str | Path | Scan, methods
     base = {k: run.stage_time[k] for k in ("load", "alignment", "views")}
     outputs = {m: run.method(m, gt_transforms) for m in methods}
     prog.finish()
-    initial = run.initial()
+    # step 1's summary, when a method ran it (c2c alone renders nothing)
+    initial = run.initial() if "detect" in run._cache else None
     ref, res = run.ref, run.res
     results = {}
     for m, (objects, transforms, match_stats, used) in outputs.items():
@@ -407,18 +413,18 @@ def run_methods(reference: str | Path | Scan, rescan: str | Path | Scan, methods
                   "alignment": {**run.alignment.to_dict(), "matrix": np.round(run.rescan_to_reference, 6).tolist(),
                                 "given_transform": run.given_transform},
                   "up": run.up.to_dict(),
-                  "views": len(run.cameras), "poses": run.pose_source, "coverage": round(initial.coverage, 4),
-                  "threshold_m": round(initial.threshold, 4),
-                  "surface_tolerance_m": round(initial.tolerance, 4),
-                  "initial_points": {"reference": int(len(initial.reference_points)),
-                                     "rescan": int(len(initial.rescan_points))},
-                  **match_stats}
+                  "views": len(run.cameras), "poses": run.pose_source, **match_stats}
+        if initial is not None:
+            inputs.update({"coverage": round(initial.coverage, 4), "threshold_m": round(initial.threshold, 4),
+                           "surface_tolerance_m": round(initial.tolerance, 4),
+                           "initial_points": {"reference": int(len(initial.reference_points)),
+                                              "rescan": int(len(initial.rescan_points))}})
         if "descriptors" in used:
             inputs["descriptor"] = {"name": cfg.descriptor.name, "points": int(run.described_points)}
             if cfg.descriptor.name == "dgcnn":
                 inputs["descriptor"]["yaw_views"] = cfg.descriptor.dgcnn_yaw_views
         stages = {}
-        if keep_stages:
+        if keep_stages and initial is not None:
             stages = {"initial_reference": (initial.reference_points, None),
                       "initial_rescan": (initial.rescan_points, None)}
             if "supervoxels" in run._cache:
@@ -460,7 +466,9 @@ def detect_changes(reference: str | Path | Scan, rescan: str | Path | Scan,
     method : ``ours`` (default), or a baseline of the paper (``pipeline/baselines.py``):
         ``palazzolo`` (step 1 only), ``taneja`` (step 1 + voxel graph cut with a colour term),
         ``ransac-inliers`` (the RANSAC inlier sets as objects), ``gt-transforms`` (ours with the
-        ground-truth transforms instead of RANSAC's: the upper bound).
+        ground-truth transforms instead of RANSAC's: the upper bound); or ``c2c``, the
+        practitioner's peer (cloud-to-cloud distance over 5 cm + Euclidean clustering, removed /
+        added by side, no moves, no rendering).
     gt_transforms : for ``gt-transforms``: a ground-truth result.json (path or dict) or 4x4 list.
     """
     return run_methods(reference, rescan, [method], poses=poses, config=config, progress=progress,

@@ -141,3 +141,66 @@ def test_gt_transforms_method_without_ground_truth_fails_first(tmp_path):
                  "--out", str(tmp_path / "o"), "--quiet"]) == 2
     assert main(["detect", str(tmp_path / "a.ply"), str(tmp_path / "b.ply"), "--method", "gt-transforms",
                  "--gt-transforms", str(tmp_path / "none.json"), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+
+
+# --- c2c: cloud-to-cloud distance + Euclidean clustering --------------------------------------
+
+def _box_points(lo, hi, step=0.02):
+    g = [np.arange(a, b + 1e-9, step) for a, b in zip(lo, hi)]
+    pts = np.stack(np.meshgrid(*g, indexing="ij"), -1).reshape(-1, 3)
+    on = np.zeros(len(pts), bool)
+    for k in range(3):
+        on |= np.isclose(pts[:, k], lo[k]) | np.isclose(pts[:, k], hi[k])
+    return pts[on]
+
+
+def _room(*boxes, seed=0):
+    """A 3 m x 3 m floor (2 cm grid, 3 mm noise) with the given boxes on it: a Scan."""
+    rng = np.random.default_rng(seed)
+    i, j = np.meshgrid(np.arange(150), np.arange(150), indexing="ij")
+    floor = np.stack([i.ravel() * 0.02, j.ravel() * 0.02, np.zeros(i.size)], 1)
+    pts = np.concatenate([floor, *[_box_points(lo, hi) for lo, hi in boxes]])
+    pts = pts + rng.normal(scale=0.003, size=pts.shape)
+    return Scan(pts, np.full((len(pts), 3), 0.5), None, None, None, "points", 0.02)
+
+
+def test_euclidean_clusters():
+    from pipeline.baselines import euclidean_clusters
+    a = _box_points((0, 0, 0), (0.3, 0.3, 0.3))
+    b = _box_points((1, 0, 0), (1.2, 0.2, 0.2))
+    lone = np.array([[3.0, 3.0, 3.0], [3.0, 3.03, 3.0]])
+    lab = euclidean_clusters(np.concatenate([b, a, lone]), 0.05, 10)
+    assert set(lab[:len(b)]) == {1} and set(lab[len(b):len(b) + len(a)]) == {0}   # the larger first
+    assert (lab[-2:] == -1).all()                                                 # too small: noise
+
+
+def test_c2c_removed_and_added_by_side():
+    from pipeline.baselines import c2c_objects
+    chair, box = ((0.5, 0.5, 0.0), (0.9, 0.9, 0.8)), ((2.0, 2.0, 0.0), (2.4, 2.3, 0.5))
+    ref, res = _room(chair, seed=1), _room(box, seed=2)
+    objs = c2c_objects(ref, res)
+    assert [o.change for o in objs] == ["removed", "added"]
+    removed, added = objs
+    assert removed.transform is None and removed.rescan is None and added.reference is None
+    # the removed object is the chair where it stood (not the floor under it), the added the box
+    assert np.all(removed.reference.points[:, :2] > 0.45) and np.all(removed.reference.points[:, :2] < 0.95)
+    assert removed.reference.points[:, 2].max() > 0.75
+    assert np.all(added.rescan.points[:, :2] > 1.95) and np.all(added.rescan.points[:, :2] < 2.45)
+    # every box point over 6 cm above the floor (farther than 5 cm from the reference's floor)
+    assert len(added.rescan.points) >= (_box_points(*box)[:, 2] > 0.06).sum()
+    assert np.array_equal(ref.points[removed.reference.index], removed.reference.points)
+    assert c2c_objects(ref, _room(chair, seed=3)) == []                           # no change: nothing
+
+
+def test_c2c_runs_without_rendering(monkeypatch):
+    import pipeline.pipeline as pp
+
+    def no_render(*args, **kwargs):
+        raise AssertionError("c2c rendered")
+    monkeypatch.setattr(pp, "render_depths", no_render)
+    chair = ((0.5, 0.5, 0.0), (0.9, 0.9, 0.8))
+    out = pp.run_methods(_room(chair, seed=1), _room(seed=2), ["c2c"], config={"alignment": {"mode": "off"}})
+    r = out["c2c"]
+    assert [o.change for o in r.objects] == ["removed"] and r.transforms == []
+    assert "render" not in r.timings_s and "c2c" in r.timings_s and "coverage" not in r.inputs
+    assert "c2c" in pp.DEFAULT_METHODS and "c2c" in pp.METHODS
