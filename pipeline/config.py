@@ -265,6 +265,17 @@ class ObjectsConfig(_Strict):
                                   "points lie this close (m) are parts of one object and merged.")
     grow_moved: bool = Field(True, description="Grow a moved object by the points of its extent that its motion "
                              "explains (after a small motion most of it is consistent with no motion too).")
+    observed_share: float = Field(
+        0.5, ge=0, le=1, description="A removed (added) object is kept only when at least this share of its "
+        "unchanged surroundings is in the rescan (reference) too: where the other scan merely ends (part of "
+        "the room unscanned) it is unobserved, not gone. 0 turns the check off. Ours.")
+    surround_radius: float = Field(0.15, gt=0, description="Radius (m) of an object's surroundings for "
+                                   "observed_share.")
+    max_continuation: float = Field(
+        0.5, gt=0, le=1, description="A removed (added) object is dropped when more than this share of its "
+        "contact with unchanged points is the same surface going on (same plane, orientation and colour): "
+        "a piece a hole in the other scan cut out of a surface that is still there, not a whole object "
+        "gone. 1 turns the check off. Ours.")
     side_min_share: float = Field(
         0.15, ge=0, le=1, description="A side with less than this share of the object's points counts as absent.")
 

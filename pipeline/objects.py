@@ -35,12 +35,18 @@
    merged; each moved object then takes every point of its extent (its footprint-aligned
    box, above the floor) that its motion explains, but no point of another object, and its
    transform is refined by ICP on the whole object.
-4. **Filter.** Objects with fewer than ``min_points`` points, a bounding-box diagonal under
+4. **Observed.** A removed (added) object is kept only when the rescan (reference) covers its
+   place: most of its unchanged surroundings (``surround_radius``) must be in the other scan
+   too (``observed_share``, :func:`observed_share`); where the other scan merely ends, the
+   object is unobserved, not gone. Nor is it kept when it is a piece cut out of a surface that
+   goes on unchanged (``max_continuation``, :func:`continuation_share`): objects go or come
+   whole, and a gap in the other scan (a hole) cuts pieces out of whatever it covers.
+5. **Filter.** Objects with fewer than ``min_points`` points, a bounding-box diagonal under
    ``min_extent``, or thinner than ``min_thickness`` (a flat patch: a hole in one scan
    that the other scan fills) are dropped, and so are objects the other scan explains
    without motion: their *absent share* (the share of their points with no point of the
    other scan within ``absent_distance``, averaged over their sides) is under ``min_absent``.
-5. **Score** in [0, 1]: for ``moved``, the mean of the two sides' ICP fitness; for the
+6. **Score** in [0, 1]: for ``moved``, the mean of the two sides' ICP fitness; for the
    other types, the absent share.
 """
 
@@ -339,6 +345,7 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
     cands = _pair_one_sided(cands, ref_points, res_points, ref_colors, res_colors, config)
 
     tree_ref, tree_res = cKDTree(ref_points), cKDTree(res_points)
+    side_context: list = [None, None]   # normals and support per side, made when first needed
     found = []   # [change, score, matrix, reference indices, rescan indices]
     queue = sorted(cands, key=lambda c: -(len(c[0]) + len(c[1])))
     while queue:
@@ -394,6 +401,20 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
                 change = "removed"
             elif len(ib) and not len(ia):
                 change = "added"
+            if change in ("removed", "added") and config.observed_share > 0:
+                own, own_tree, changed, other_tree, idx = ((ref_points, tree_ref, ref_changed, tree_res, ia)
+                                                           if change == "removed" else
+                                                           (res_points, tree_res, res_changed, tree_ref, ib))
+                if observed_share(own, own_tree, changed, other_tree, idx, config) < config.observed_share:
+                    continue   # the other scan does not cover the place: unobserved, not gone / new
+            if change in ("removed", "added") and config.max_continuation < 1:
+                side = 0 if change == "removed" else 1
+                if side_context[side] is None:
+                    side_context[side] = _SideContext(*((ref_points, ref_colors, tree_ref) if side == 0
+                                                       else (res_points, res_colors, tree_res)))
+                if side_context[side].continuation(ia if side == 0 else ib, ref_changed if side == 0
+                                                   else res_changed) > config.max_continuation:
+                    continue   # a piece cut out of a surface that is still there: a gap, not a change
             score = float(np.mean(absent))
         found.append([change, round(float(np.clip(score, 0, 1)), 4), matrix, ia, ib])
     if config.grow_moved:
@@ -404,6 +425,104 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
         side_b = ObjectSide(res_points[ib], res_colors[ib] if res_colors is not None else None, ib) if len(ib) else None
         objects.append(ChangedObject(len(objects), change, score, matrix, side_a, side_b))
     return objects
+
+
+def observed_share(points: np.ndarray, tree: cKDTree, changed: np.ndarray, other_tree: cKDTree,
+                   index: np.ndarray, config: ObjectsConfig) -> float:
+    """Share of a one-sided object's unchanged surroundings that the other scan also holds.
+
+    An object found on one side only is gone (or new) only where the other scan covers the
+    place; where the other scan merely ends (part of the room unscanned, a gap in coverage)
+    it says nothing. The surroundings are this side's unchanged points within
+    ``surround_radius`` (m) of the object's points ``points[index]`` (the floor around it, the
+    wall behind); the share of them with a point of the other scan within ``absent_distance``
+    is returned (1.0 when the object has no unchanged surroundings). points (N, 3) with its
+    cKDTree ``tree``; changed (N,) bool; other_tree: the other scan's cKDTree.
+    """
+    sub = points[index][:: max(1, len(index) // 2000)]
+    near = tree.query_ball_point(sub, config.surround_radius)
+    ring = np.unique(np.concatenate([np.asarray(n, dtype=np.int64) for n in near])) if len(near) else index[:0]
+    ring = ring[~changed[ring]]
+    ring = np.setdiff1d(ring, index, assume_unique=True)
+    if not len(ring):
+        return 1.0
+    d, _ = other_tree.query(points[ring], distance_upper_bound=config.absent_distance)
+    return float(np.isfinite(d).mean())
+
+
+SUPPORT_CELL = 0.5     # m: the xy grid on which the local support (floor) height is taken
+SUPPORT_BAND = 0.05    # m: points this close above the local support height are support
+
+
+def support_mask(points: np.ndarray) -> np.ndarray:
+    """(N,) bool: points of the local support surface (the floor; where the floor is hidden, what
+    covers it), z up: per ``SUPPORT_CELL`` xy cell, the points within ``SUPPORT_BAND`` above the
+    cell's 3rd-percentile height. Robust to a floor that varies by a few centimetres over a room."""
+    cell = np.floor(points[:, :2] / SUPPORT_CELL).astype(np.int64)
+    _, inv = np.unique(cell, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    order = np.lexsort((points[:, 2], inv))
+    counts = np.bincount(inv)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    low = points[order[starts + (0.03 * (counts - 1)).astype(np.int64)], 2]
+    return points[:, 2] - low[inv] < SUPPORT_BAND
+
+
+CONTINUATION_COLOUR = 0.1   # largest colour difference (per channel, [0, 1]) across a continuing surface
+
+
+class _SideContext:
+    """One scan's normals (PCA of 16 neighbours), support mask and spacing, for
+    :meth:`continuation`. points (N, 3) m, colors (N, 3) in [0, 1] or None, tree its cKDTree."""
+
+    def __init__(self, points: np.ndarray, colors: np.ndarray | None, tree: cKDTree):
+        self.points, self.colors, self.tree = points, colors, tree
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(16))
+        self.normals = np.asarray(pcd.normals)
+        self.support = support_mask(points)
+        sample = points[:: max(1, len(points) // 5000)]
+        self.spacing = float(np.median(tree.query(sample, k=2)[0][:, 1]))
+
+    def continuation(self, index: np.ndarray, changed: np.ndarray) -> float:
+        """Share of a one-sided object's contact with this scan's unchanged points that is the
+        same surface going on (:func:`continuation_share`)."""
+        return continuation_share(self.points, self.normals, self.colors, self.tree, self.support,
+                                  changed, index, 2.5 * self.spacing, max(0.01, 0.5 * self.spacing))
+
+
+def continuation_share(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | None, tree: cKDTree,
+                       support: np.ndarray, changed: np.ndarray, index: np.ndarray, contact: float,
+                       offset: float) -> float:
+    """How much of a one-sided object's edge is a cut through a surface that goes on unchanged.
+
+    Objects go or come whole. A removed chair touches unchanged points only where it stood (the
+    floor, its support) or leaned (a wall, a neighbour: another surface, at an angle, a gap or
+    another colour). A piece that a gap in the other scan cut out of a sofa (a hole) touches the
+    rest of the sofa along the whole cut, and there the surface simply goes on: same plane
+    (offset along the normal under ``offset`` m), same orientation (normals within 37 degrees),
+    same colour (every channel within ``CONTINUATION_COLOUR``). Of the object's points
+    ``points[index]`` that have an unchanged point within ``contact`` (m), the share that have one
+    on which their surface goes on (support points excluded) is returned; 0 when none touches.
+    points, normals (N, 3); colors (N, 3) or None; tree: cKDTree of points; support, changed (N,) bool.
+    """
+    mine = np.zeros(len(points), dtype=bool)
+    mine[index] = True
+    touching = going_on = 0
+    for i, near in zip(index, tree.query_ball_point(points[index], contact)):
+        near = np.asarray(near, dtype=np.int64)
+        near = near[~mine[near] & ~changed[near]]
+        if not len(near):
+            continue
+        touching += 1
+        near = near[~support[near]]
+        if not len(near):
+            continue
+        same = (np.abs((points[i] - points[near]) @ normals[i]) < offset) & (np.abs(normals[near] @ normals[i]) > 0.8)
+        if colors is not None:
+            same &= np.abs(colors[near] - colors[i]).max(axis=1) < CONTINUATION_COLOUR
+        going_on += bool(same.any())
+    return going_on / touching if touching else 0.0
 
 
 def _merge_and_grow(found: list, ref_points: np.ndarray, res_points: np.ndarray, tree_ref: cKDTree,
