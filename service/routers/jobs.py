@@ -94,7 +94,7 @@ async def submit(request: Request, caller: Annotated[Caller, Depends(current_cal
         await check_quota()
     if app.state.uploads_in_flight >= settings.max_concurrent_uploads:
         raise Problem(503, f"{settings.max_concurrent_uploads} uploads are streaming already; retry shortly.",
-                      "too_many_uploads", {"Retry-After": "5"})
+                      "too_many_uploads", {"Retry-After": "5", "Connection": "close"})
     app.state.uploads_in_flight += 1
     try:
         return await _submit(request, caller, idempotency_key, check_quota)

@@ -34,6 +34,11 @@ def assert_problem(r: httpx.Response, status: int, code: str | None = None) -> d
     return body
 
 
+def staged(svc) -> list:
+    """Staged uploads, less the planted one of a live process (the start-up test removes it)."""
+    return [p for p in (svc.data_dir / "uploads").iterdir() if p != svc.live_upload]
+
+
 def _dead_pid() -> int:
     p = subprocess.Popen(["true"])
     p.wait()
@@ -187,7 +192,7 @@ def test_long_or_broken_multipart_boundaries_are_400(svc, client, pair):
                                headers={"Content-Type": "multipart/form-data; boundary=x"}), 400, "bad_multipart")
     assert_problem(client.post("/v1/jobs", content=b"x", headers={"Content-Type": "multipart/form-data"}), 400)
     assert submit(client, pair, config=None).status_code == 202  # still serving
-    assert not list((svc.data_dir / "uploads").iterdir())
+    assert not staged(svc)
 
 
 def test_config_values_are_bounded(client, pair):
@@ -268,6 +273,15 @@ def test_a_stalled_upload_is_408_and_uploads_are_bounded(svc, client, pair):
         r = submit(client, pair, config=None)
         assert_problem(r, 503, "too_many_uploads")
         assert r.headers["retry-after"]
+        extra = _stalled_upload(svc.base_url, svc.key)  # a stalled client over the bound: answered and let go
+        try:
+            status, _ = _read_status(extra)
+            assert status == 503
+            extra.settimeout(3)
+            while extra.recv(65536):  # the server closes the connection (its file descriptor is freed)
+                pass
+        finally:
+            extra.close()
         assert client.get("/healthz").status_code == 200
         t0 = time.monotonic()
         for s in socks:
@@ -280,7 +294,7 @@ def test_a_stalled_upload_is_408_and_uploads_are_bounded(svc, client, pair):
     r = submit(client, pair, config=None)
     assert r.status_code == 202, r.text
     client.post(f"/v1/jobs/{r.json()['id']}/cancel")
-    assert not list((svc.data_dir / "uploads").iterdir())
+    assert not staged(svc)
 
 
 def test_generated_webhook_secret_is_private(tmp_path):
