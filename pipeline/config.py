@@ -276,6 +276,10 @@ class ObjectsConfig(_Strict):
         "contact with unchanged points is the same surface going on (same plane, orientation and colour): "
         "a piece a hole in the other scan cut out of a surface that is still there, not a whole object "
         "gone. 1 turns the check off. Ours.")
+    max_support_share: float = Field(
+        0.3, gt=0, le=1, description="A removed (added) object more than this share of which is support (the "
+        "lowest surface, within 5 cm, of its 0.5 m cell: the floor) is dropped: floor revealed where something "
+        "stood, or a gap in the floor (on real-quick: false ones 0.31-0.99, true ones 0.06-0.17). Ours.")
     side_min_share: float = Field(
         0.15, ge=0, le=1, description="A side with less than this share of the object's points counts as absent.")
 

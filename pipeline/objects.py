@@ -40,7 +40,9 @@
    too (``observed_share``, :func:`observed_share`); where the other scan merely ends, the
    object is unobserved, not gone. Nor is it kept when it is a piece cut out of a surface that
    goes on unchanged (``max_continuation``, :func:`continuation_share`): objects go or come
-   whole, and a gap in the other scan (a hole) cuts pieces out of whatever it covers.
+   whole, and a gap in the other scan (a hole) cuts pieces out of whatever it covers. Nor when
+   more than ``max_support_share`` of it is support (:func:`support_mask`, the floor): floor
+   revealed where something stood, or a gap in the floor, is no object.
 5. **Filter.** Objects with fewer than ``min_points`` points, a bounding-box diagonal under
    ``min_extent``, or thinner than ``min_thickness`` (a flat patch: a hole in one scan
    that the other scan fills) are dropped, and so are objects the other scan explains
@@ -412,8 +414,10 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
                 if side_context[side] is None:
                     side_context[side] = _SideContext(*((ref_points, ref_colors, tree_ref) if side == 0
                                                        else (res_points, res_colors, tree_res)))
-                if side_context[side].continuation(ia if side == 0 else ib, ref_changed if side == 0
-                                                   else res_changed) > config.max_continuation:
+                ctx, own_idx = side_context[side], (ia if side == 0 else ib)
+                if ctx.support[own_idx].mean() > config.max_support_share:
+                    continue   # mostly floor: floor revealed where something stood, or a gap in it
+                if ctx.continuation(own_idx, ref_changed if side == 0 else res_changed) > config.max_continuation:
                     continue   # a piece cut out of a surface that is still there: a gap, not a change
             score = float(np.mean(absent))
         found.append([change, round(float(np.clip(score, 0, 1)), 4), matrix, ia, ib])
