@@ -13,8 +13,9 @@ their static majority:
     robust point-to-plane ICP (Open3D, Tukey kernel) from the current pose, twice (coarse,
     then fine correspondence distance). The Tukey kernel gives zero weight to residuals
     beyond its width, so moved furniture does not pull the fit. A refinement that moves no
-    point of the scan by more than ``keep_motion`` is not applied: scans that already agree
-    within noise keep the identity exactly.
+    point of the scan by more than ``keep_motion``, or that puts fewer rescan points within
+    ``tight_distance`` of the reference than the current pose does, is not applied: scans that
+    already agree within noise keep the identity exactly.
 ``auto`` (default)
     the refinement from the current pose; when it converges with at least
     ``agree_overlap`` overlap and a small correction the scans already agree and that is
@@ -539,6 +540,9 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
         return max(overlap_share(ref_tree, res_tree, ref_probe, res_probe, res_probe_normals, up_ref.vector, m,
                                  cfg.overlap_distance))
 
+    def tight_fit(m):   # share of the ICP's rescan points within 2 cm of the reference
+        return float(_REG.evaluate_registration(src, ref, cfg.tight_distance, m).fitness)
+
     def fit_stats(m):
         ev = _REG.evaluate_registration(src, ref, 0.5 * cfg.icp_distance, m)
         return float(ev.fitness), float(ev.inlier_rmse)
@@ -552,7 +556,9 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
 
     m_icp, _, _ = robust_icp(src, ref, eye, cfg)
     ov_icp = overlap(m_icp)
-    small = max_motion(m_icp, res_xyz) <= cfg.agree_motion and rotation_angle_deg(m_icp) <= cfg.agree_rotation_deg
+    centre = res_xyz.mean(axis=0)
+    shift = float(np.linalg.norm(transform_rigid(m_icp, centre[None])[0] - centre))
+    small = shift <= cfg.agree_motion and rotation_angle_deg(m_icp) <= cfg.agree_rotation_deg
     agree = small and ov_icp >= cfg.agree_overlap
     candidates = [("icp", m_icp, ov_icp)]
     margin = 1.0
@@ -587,8 +593,8 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
         if other:
             margin = float(np.clip((1.0 - other[0][2] / max(best[2], 1e-9)) / 0.25, 0.0, 1.0))
     name, m, ov = candidates[0]
-    if name == "icp" and (max_motion(m, res_xyz) <= cfg.keep_motion or ov < ov_eye):
-        name, m, ov = "identity", eye, ov_eye
+    if name == "icp" and (max_motion(m, res_xyz) <= cfg.keep_motion or tight_fit(m) < tight_fit(eye)):
+        name, m, ov = "identity", eye, ov_eye   # a refinement that fits no closer is not applied
     fit, rmse = fit_stats(m)
     conf = _confidence(ov, cfg) * margin
     if ov < cfg.min_overlap:

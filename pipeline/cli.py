@@ -168,7 +168,23 @@ def _cmd_eval(args) -> int:
     return 0
 
 
+def _cmd_bench_align(args) -> int:
+    """``ocm bench --suite align``: the alignment stage on real revisits and offset pairs."""
+    from .alignbench import format_align, run_align_suite
+    log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
+    report = run_align_suite(detect=args.detect, log=log)
+    print(format_align(report, "table" if args.format == "table" else args.format))
+    if args.write:
+        Path(args.write).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.write).write_text(format_align(report, "markdown") + "\n")
+    if args.save_json:
+        Path(args.save_json).write_text(format_align(report, "json"))
+    return 0
+
+
 def _cmd_bench(args) -> int:
+    if args.suite == "align":
+        return _cmd_bench_align(args)
     from .bench import format_rows, results_markdown, run_suite
     from .pipeline import METHODS
     for m in args.methods or []:
@@ -279,12 +295,14 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=_cmd_eval)
     b = sub.add_parser("bench", help="run a benchmark suite: every method on seeded synthetic pairs")
-    b.add_argument("--suite", choices=["quick", "full", "semi-real", "real", "real-quick"], default="quick",
+    b.add_argument("--suite", choices=["quick", "full", "semi-real", "real", "real-quick", "align"], default="quick",
                    help="quick: 6 synthetic pairs, full: 34; both add the semi-real cases; semi-real: those alone; "
                    "real: the real-scan suite built from ../shared/data (pipeline/realscan.py), "
-                   "real-quick: 12 of its pairs")
+                   "real-quick: 12 of its pairs; align: the alignment stage (pipeline/alignbench.py)")
     b.add_argument("--methods", nargs="+", help="methods to run (default: all on the synthetic suites; "
                    "ours palazzolo taneja c2c on the real suites)")
+    b.add_argument("--detect", action="store_true", help="with --suite align: also run the detection on the real "
+                   "revisits and on 2 synthetic pairs (slow)")
     b.add_argument("--descriptor", choices=["fpfh", "dgcnn"],
                    help="override descriptor.name; a non-default descriptor names its rows METHOD+DESCRIPTOR "
                    "(merge with an FPFH run for the descriptor table)")

@@ -55,11 +55,16 @@ class AlignmentConfig(_Strict):
                                     "of the other scan within this (m) overlaps (the larger share of the two scans).")
     agree_overlap: float = Field(0.5, gt=0, le=1, description="auto: the scans already agree when ICP from the "
                                  "current pose reaches this overlap with a small correction.")
-    agree_motion: float = Field(0.5, gt=0, description="auto: a small correction moves no point more than this (m).")
-    agree_rotation_deg: float = Field(10.0, gt=0, description="auto: ... and rotates by at most this (deg).")
+    agree_motion: float = Field(0.1, gt=0, description="auto: a small correction moves the rescan's centroid by at "
+                                "most this (m): ICP slides a regular room along its walls by tens of cm into a "
+                                "wrong pose with high overlap, so larger corrections go to the global search "
+                                "(where the ICP pose still competes).")
+    agree_rotation_deg: float = Field(3.0, gt=0, description="auto: ... and rotates by at most this (deg).")
     keep_motion: float = Field(
         0.005, ge=0, description="A refinement moving no point of the scan more than this (m) is not applied: "
         "scans that agree within noise keep the identity exactly.")
+    tight_distance: float = Field(0.02, gt=0, description="A refinement is applied only when it puts at least as "
+                                  "many rescan points within this (m) of the reference as the current pose.")
     min_overlap: float = Field(0.35, gt=0, le=1, description="Below this overlap after the best alignment the "
                                "run is refused (alignment_failed): revisits of one real room overlap by 0.45-0.96, "
                                "different rooms by at most 0.27.")

@@ -16,6 +16,9 @@ Connects only to listeners on 127.0.0.1 that it started itself. Scenarios:
 * ``ssrf``          the issue's callback_url list at submit, and the delivery-time check with a
                     stubbed resolver: URLs accepted, connections made to the test's own listener.
 * ``hang``          Redis SIGSTOPped: seconds until POST /v1/jobs answers (503 expected).
+* ``stall``         --stalls uploads that stop sending: the API's file descriptors, /healthz latency,
+                    what each stalled client is answered (408 after the idle timeout, or 503 at once
+                    above the concurrent-upload bound).
 """
 
 from __future__ import annotations
@@ -426,17 +429,58 @@ def hang(root, rds, pair) -> dict:
     return out
 
 
+def stall(root, rds, pair, n: int) -> dict:
+    """n stalled uploads at once: what they hold in the API, and how /healthz answers meanwhile."""
+    sys.path.insert(0, str(ROOT / "tests" / "service"))
+    from test_hardening import _read_status, _stalled_upload
+
+    out = {"stalled": n}
+    with Env(root, rds, pair, OCM_BODY_TIMEOUT_S=10) as d:
+        d.start_api()
+        key = d.new_key("stall")
+        pid = d.api.p.pid
+        fds = lambda: len(os.listdir(f"/proc/{pid}/fd"))  # noqa: E731
+        out["api_fds_idle"] = fds()
+        socks = []
+        for _ in range(n):
+            try:
+                socks.append(_stalled_upload(d.base_url, key))
+            except OSError:
+                break
+        time.sleep(2)
+        out["api_fds_with_stalls"] = fds()
+        t0 = time.monotonic()
+        out["healthz_status"] = httpx.get(d.base_url + "/healthz", timeout=30).status_code
+        out["healthz_s"] = round(time.monotonic() - t0, 3)
+        codes = {}
+        for s in socks:
+            s.settimeout(20)
+            try:
+                code, _ = _read_status(s)
+            except (OSError, ValueError, IndexError):
+                code = "none"
+            codes[str(code)] = codes.get(str(code), 0) + 1
+        out["answers"] = codes
+        for s in socks:
+            s.close()
+        time.sleep(1)
+        out["api_fds_after"] = fds()
+    log(f"stall: {out}")
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--only", nargs="*", default=None,
-                   choices=["worker-kill", "redis-restart", "api-kill", "fuzz", "ssrf", "hang"])
+                   choices=["worker-kill", "redis-restart", "api-kill", "fuzz", "ssrf", "hang", "stall"])
+    p.add_argument("--stalls", type=int, default=500)
     p.add_argument("--kills", type=int, default=10)
     p.add_argument("--api-kills", type=int, default=5)
     p.add_argument("--fuzz", type=int, default=1000)
     p.add_argument("--fuzz-seconds", type=float, default=900)
     p.add_argument("--json", help="write the figures here")
     args = p.parse_args(argv)
-    only = args.only or ["ssrf", "hang", "fuzz", "api-kill", "redis-restart", "worker-kill"]
+    only = args.only or ["ssrf", "hang", "stall", "fuzz", "api-kill", "redis-restart", "worker-kill"]
     from pipeline.synth import SynthConfig, make_pair, write_pair
 
     root = Path(tempfile.mkdtemp(prefix="ocm-chaos-"))
@@ -460,6 +504,8 @@ def main(argv=None) -> int:
                 figures[name] = ssrf(root, rds, pair)
             elif name == "hang":
                 figures[name] = hang(root, rds, pair)
+            elif name == "stall":
+                figures[name] = stall(root, rds, pair, args.stalls)
             figures[name]["seconds"] = round(time.time() - t, 1)
     finally:
         rds.stop()

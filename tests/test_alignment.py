@@ -299,3 +299,43 @@ def test_pipeline_aligns_a_turned_rescan_and_reports_it(tmp_path):
     assert "alignment" in result.timings_s
     for s in score_objects(out, d / "ground_truth"):
         assert s.iou > 0.5 and s.predicted_change == s.change, s
+
+
+# ----------------------------------------------------------------------------------------------
+# the benchmark (ocm bench --suite align)
+
+
+def test_bench_offsets_stay_within_their_bounds():
+    from pipeline.alignbench import random_offset, residual_offset
+    rng = np.random.default_rng(0)
+    yaws, tilts = [], []
+    for _ in range(200):
+        m = random_offset(rng)
+        assert np.linalg.norm(m[:3, 3]) <= 3.0 + 1e-9
+        tilts.append(np.degrees(np.arccos(np.clip(m[2, 2], -1, 1))))
+        yaws.append(np.degrees(np.arctan2(m[1, 0], m[0, 0])) % 360)
+        r = residual_offset(rng)
+        assert 0.005 - 1e-9 <= np.linalg.norm(r[:3, 3]) <= 0.02 + 1e-9
+        assert 0.2 - 1e-6 <= rotation_angle_deg(r) <= 1.0 + 1e-6
+    assert max(tilts) <= 2.0 + 1e-6 and max(tilts) > 1.5
+    assert np.histogram(yaws, bins=4, range=(0, 360))[0].min() > 30     # any yaw
+
+
+def test_bench_summary_counts_successes_and_refusals():
+    from pipeline.alignbench import format_align, summary
+    trials = {"offset-real": [{"ok": True, "t_err": 0.01, "r_err": 0.1, "seconds": 1.0},
+                              {"ok": False, "t_err": 0.5, "r_err": 90.0, "seconds": 3.0},
+                              {"ok": False, "error": "alignment_failed", "seconds": 2.0}]}
+    rows = summary(trials)
+    assert rows[0]["success"] == pytest.approx(1 / 3) and rows[0]["refused"] == 1
+    assert rows[0]["max_s"] == 3.0 and rows[0]["median_t_err_m"] == pytest.approx(0.255)
+    assert "offset-real" in format_align({"rows": rows, "trials": trials})
+
+
+@pytest.mark.shared_data
+def test_bench_lists_every_pair_of_scans_of_one_room():
+    from pipeline.alignbench import revisit_pairs
+    pairs = revisit_pairs(_need(SHARED / "data"))
+    assert ("scene0000_00", "scene0000_02") in pairs and ("scene0003_01", "scene0003_02") in pairs
+    assert all(a[:9] == b[:9] and a < b for a, b in pairs)
+    assert len(pairs) == 15       # rooms scanned 3, 2, 2, 3, 2, 3, 3 times
