@@ -109,11 +109,12 @@ def prepare_real_case(case: Case, cache: Path, data_root: str | Path | None = No
     """A real-scan case's folder, built once from the shared data (:func:`pipeline.realscan.build_case`);
     raises :class:`pipeline.realscan.DataAbsent` / ``BuildError``."""
     import shutil
-    from .realscan import BUILD_VERSION, build_case
+    from .realscan import build_case, build_version
     from .semireal import default_data_root
     folder = cache / case.name
     stamp = folder / "case.json"
-    want = {"seed": case.seed, "scenario": case.scenario, "room": case.synth["room"], "version": BUILD_VERSION}
+    want = {"seed": case.seed, "scenario": case.scenario, "room": case.synth["room"],
+            "version": build_version(case.scenario)}
     if stamp.is_file() and (folder / "ground_truth" / "result.json").is_file():
         if {k: v for k, v in json.loads(stamp.read_text()).items() if k in want} == want:
             return folder

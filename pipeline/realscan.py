@@ -56,10 +56,11 @@ Real no-change pairs:
   from two PARTLY overlapping frame ranges (frames 0-60 % and 40-100 % of the sequence), so the
   coverage differs as in a real revisit; rendered from the real poses.
 - ``revisit``: two real ScanNet scans of one room at different times (furniture really moved,
-  no change labels). The rescan is aligned once at build time (:func:`align_revisit`: ICP on the
-  NYU40 wall / floor / ceiling points from each of the four 90-degree yaw turns, then a fine
-  ICP) and stored aligned. These pairs are scored on structure only (no IoU): the share of the
-  structure points (``ground_truth/structure_reference.ply`` and ``structure_rescan.ply``)
+  no change labels). The rescan is aligned once at build time (:func:`align_revisit`: from each of
+  the four 90-degree yaw turns, the plan-view cross-correlation of the wall points, then ICP on
+  the NYU40 wall / floor / ceiling points; the best turn, then a fine ICP) and stored aligned.
+  scene0001_00/01 is left out: it does not align that way. These pairs are scored on structure
+  only (no IoU): the share of the structure points (``ground_truth/structure_reference.ply`` and ``structure_rescan.ply``)
   within 2 cm of a reported object's points (:func:`pipeline.metrics.structure_counts`).
 """
 
@@ -82,6 +83,12 @@ STRUCTURE_NYU40 = (1, 2, 22)                 # wall, floor, ceiling
 FLOOR_NYU40 = 2
 MOVABLE_NYU40 = (3, 5, 6, 7, 10, 14, 15, 17, 29, 32, 39)
 BUILD_VERSION = 1                             # bump to rebuild cached cases
+SCENARIO_VERSIONS = {"revisit": 2}            # per scenario (revisit 2: walls' plan-view correlation first)
+
+
+def build_version(scenario: str) -> int:
+    """The version stamped on a cached case of ``scenario`` (a change rebuilds it)."""
+    return BUILD_VERSION * 100 + SCENARIO_VERSIONS.get(scenario, 1)
 
 CLEAR_FREE = 0.05      # m: a freely placed object is this far from everything
 CLEAR_NEAR = 0.02      # m: a turned / slid object (it stays among its neighbours)
@@ -504,9 +511,9 @@ SCENARIOS = ("moved", "turned", "slid", "removed", "added", "touching", "floor-c
 _PLAN = {
     "moved": ["scene0000_00", "scene0001_00", "scene0002_01", "scene0003_00", "scene0005_00", "scene0006_00",
               "scene0009_00", "scene0008_00"],
-    "turned": ["scene0001_01", "scene0003_01", "scene0006_02", "scene0008_00", "scene0009_01", "3rscan-2",
+    "turned": ["scene0001_01", "scene0003_01", "scene0006_02", "scene0008_00", "scene0009_01", "scene0005_01",
                "scene0004_00"],
-    "slid": ["scene0000_01", "scene0002_00", "scene0004_00", "scene0005_01", "scene0009_02", "scene0001_00"],
+    "slid": ["scene0000_01", "scene0002_00", "scene0008_00", "scene0005_01", "scene0009_02", "scene0001_00"],
     "removed": ["scene0000_02", "scene0003_02", "scene0006_02", "scene0008_00", "scene0001_00", "scene0004_00",
                 "3rscan-2"],
     "added": ["scene0001_01", "scene0002_01", "scene0003_00", "scene0005_00", "scene0007_00", "scene0006_01"],
@@ -516,14 +523,15 @@ _PLAN = {
     "mixed": ["scene0000_02", "scene0002_00", "scene0001_01", "scene0006_00", "scene0008_00", "scene0009_00"],
     "no-change": ["scene0001_01", "scene0004_00", "scene0005_00", "scene0007_00", "scene0009_01", "scene0006_01"],
     "kitchen-no-change": ["7scenes-kitchen"],
-    "revisit": ["scene0000_00+scene0000_01", "scene0000_01+scene0000_02", "scene0001_00+scene0001_01",
-                "scene0002_00+scene0002_01", "scene0003_00+scene0003_01", "scene0003_01+scene0003_02",
+    # scene0001_00/01 is left out: it does not align (best fitness 0.31-0.45 at 5 cm, walls 0.25 m off)
+    "revisit": ["scene0000_00+scene0000_01", "scene0000_01+scene0000_02", "scene0002_00+scene0002_01",
+                "scene0003_00+scene0003_01", "scene0003_01+scene0003_02",
                 "scene0005_00+scene0005_01", "scene0006_00+scene0006_01", "scene0006_01+scene0006_02",
                 "scene0009_00+scene0009_01", "scene0009_01+scene0009_02", "dense:scene0000_01+scene0000_02"],
 }
 # real-quick: about one pair per scenario over several rooms (a subset of real: same cache)
 _QUICK = {"moved": [0, 6], "turned": [0], "slid": [1], "removed": [0], "added": [2], "touching": [1],
-          "floor-coloured": [1], "mixed": [3], "no-change": [2], "kitchen-no-change": [0], "revisit": [2]}
+          "floor-coloured": [1], "mixed": [3], "no-change": [2], "kitchen-no-change": [0], "revisit": [3]}
 
 
 def suite_plan() -> list[tuple[str, str, int]]:
@@ -749,16 +757,41 @@ def _icp(src: np.ndarray, dst: np.ndarray, init: np.ndarray, dist: float):
     return np.asarray(r.transformation), float(r.fitness), float(r.inlier_rmse)
 
 
-def align_revisit(ref_structure: np.ndarray, res_structure: np.ndarray) -> tuple[np.ndarray, dict]:
-    """The 4x4 taking a real revisit's rescan onto its reference: ICP (point-to-plane) of the
-    rescan's structure points (M, 3) m onto the reference's (N, 3) from each of the four
-    90-degree yaw turns about the structure's centre (centres matched), coarse to fine (30,
-    10, 5 cm), the best by fitness at 5 cm; then a fine ICP at 2.5 cm."""
-    c_ref = np.r_[(ref_structure[:, :2].min(0) + ref_structure[:, :2].max(0)) / 2, 0.0]
-    c_res = np.r_[(res_structure[:, :2].min(0) + res_structure[:, :2].max(0)) / 2, 0.0]
+def xy_shift(a_xy: np.ndarray, b_xy: np.ndarray, cell: float = 0.05) -> np.ndarray:
+    """(2,) translation (m) that best lays the (M, 2) points ``b_xy`` onto the (N, 2) ``a_xy``:
+    the peak of the cross-correlation (FFT) of their occupancy images on a ``cell`` (m) grid."""
+    o = np.minimum(a_xy.min(0), b_xy.min(0))
+    n = (np.ceil((np.maximum(a_xy.max(0), b_xy.max(0)) - o) / cell).astype(int) + 1) * 2
+
+    def image(xy):
+        im = np.zeros(n)
+        k = np.floor((xy - o) / cell).astype(int)
+        im[k[:, 0], k[:, 1]] = 1.0
+        return im
+    corr = np.fft.irfft2(np.fft.rfft2(image(a_xy)) * np.conj(np.fft.rfft2(image(b_xy))), s=n)
+    s = np.array(np.unravel_index(np.argmax(corr), corr.shape))
+    s = np.where(s > n // 2, s - n, s)
+    return s * cell
+
+
+def align_revisit(ref_structure: np.ndarray, res_structure: np.ndarray, ref_walls: np.ndarray | None = None,
+                  res_walls: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+    """The 4x4 taking a real revisit's rescan onto its reference (both z up, metres).
+
+    For each of the four 90-degree yaw turns of the rescan: the xy translation from the
+    cross-correlation of the wall points' plan views (:func:`xy_shift`; ``*_walls`` (K, 3),
+    default the structure points), the height from the floors' lowest percentile, then ICP
+    (point-to-plane) of the rescan's structure points (M, 3) onto the reference's (N, 3), coarse
+    to fine (30, 10, 5 cm); the turn with the best fitness at 5 cm wins; a fine ICP at 2.5 cm."""
+    ref_walls = ref_structure if ref_walls is None or len(ref_walls) < 100 else ref_walls
+    res_walls = res_structure if res_walls is None or len(res_walls) < 100 else res_walls
+    c = np.r_[res_structure[:, :2].mean(0), 0.0]
+    dz = np.percentile(ref_structure[:, 2], 2) - np.percentile(res_structure[:, 2], 2)
     fits = []
     for k in range(4):
-        m = _shift(c_ref - c_res) @ _rot_z(k * math.pi / 2, c_res)
+        turn = _rot_z(k * math.pi / 2, c)
+        t = xy_shift(ref_walls[:, :2], transform_points(turn, res_walls)[:, :2])
+        m = _shift([t[0], t[1], dz]) @ turn
         for dist in (0.3, 0.1, 0.05):
             m, fit, rmse = _icp(res_structure, ref_structure, m, dist)
         fits.append((fit, k, m))
@@ -775,7 +808,7 @@ def build_revisit(root: Path, pair: str, folder: Path) -> dict:
     a, b = pair.split(":")[-1].split("+")
     ra, rb = load_scannet(root, a, dense), load_scannet(root, b, dense)
     sa, sb = np.isin(ra.nyu, STRUCTURE_NYU40), np.isin(rb.nyu, STRUCTURE_NYU40)
-    m, info = align_revisit(ra.points[sa], rb.points[sb])
+    m, info = align_revisit(ra.points[sa], rb.points[sb], ra.points[ra.nyu == 1], rb.points[rb.nyu == 1])
     # a clear winner among the four turns (fitness at 5 cm: about 0.45-0.9 on these scans, the
     # runner-up at most 0.75 x the winner)
     if info["fitness_5cm"] < 0.4 or info["runner_up_fitness_5cm"] > 0.8 * info["fitness_5cm"]:

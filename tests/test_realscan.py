@@ -176,3 +176,15 @@ def test_build_revisit_aligns(tmp_path):
     from scipy.spatial import cKDTree
     # aligned: most structure points of the rescan lie within 5 cm of the reference's
     assert np.mean(cKDTree(sref).query(sres)[0] < 0.05) > 0.6
+
+
+def test_xy_shift_finds_the_offset_of_two_plans():
+    from pipeline.realscan import xy_shift
+    rng = np.random.default_rng(0)
+    # an L-shaped room's walls in plan view, the rescan 0.35 m / -0.6 m off and partly missing
+    walls = np.concatenate([np.c_[rng.uniform(0, 5, 800), np.zeros(800)],
+                            np.c_[np.zeros(500), rng.uniform(0, 3, 500)],
+                            np.c_[rng.uniform(0, 2, 300), np.full(300, 3.0)],
+                            np.c_[np.full(300, 5.0), rng.uniform(0, 1.5, 300)]])
+    rescan = walls[rng.random(len(walls)) < 0.7] - [0.35, -0.6]
+    assert np.allclose(xy_shift(walls, rescan), [0.35, -0.6], atol=0.051)
