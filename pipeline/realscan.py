@@ -60,8 +60,9 @@ Real no-change pairs:
   the four 90-degree yaw turns, the plan-view cross-correlation of the wall points, then ICP on
   the NYU40 wall / floor / ceiling points; the best turn, then a fine ICP) and stored aligned.
   scene0001_00/01 is left out: it does not align that way. These pairs are scored on structure
-  only (no IoU): the share of the structure points (``ground_truth/structure_reference.ply`` and ``structure_rescan.ply``)
-  within 2 cm of a reported object's points (:func:`pipeline.metrics.structure_counts`).
+  only (no IoU): the share of the structure points (``ground_truth/structure_reference.ply``
+  and ``structure_rescan.ply``) within 2 cm of a reported object's points
+  (:func:`pipeline.metrics.structure_counts`).
 """
 
 from __future__ import annotations
