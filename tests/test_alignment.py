@@ -278,27 +278,28 @@ def test_scans_of_different_rooms_are_refused():
 
 @pytest.mark.slow
 def test_pipeline_aligns_a_turned_rescan_and_reports_it(tmp_path):
-    """A synthetic pair whose rescan is turned and shifted, no rescan-to-reference: the changes
-    are found as with the aligned pair, and result.json says what was applied."""
+    """A synthetic pair whose rescan is turned and shifted, no rescan-to-reference: the pipeline
+    works on the rescan as if it had been given aligned (the c2c method, which needs no
+    rendering, finds the same objects), and result.json says what was applied."""
     from pipeline import detect_changes
     from pipeline.io import load_scan
-    from pipeline.metrics import score_objects
     from pipeline.pipeline import transform_scan
     from pipeline.synth import write_pair
     write_pair(make_pair(0, SynthConfig()), tmp_path / "pair")
     d = tmp_path / "pair"
+    ref, res = load_scan(d / "reference.ply"), load_scan(d / "rescan.ply")
     true = _rigid(90.0, [1.5, 2.0, 0.0])
-    res = transform_scan(load_scan(d / "rescan.ply"), np.linalg.inv(true))
-    result = detect_changes(load_scan(d / "reference.ply"), res, poses=d / "poses.json")
-    out = result.write(tmp_path / "out")
-    info = result.to_dict()["inputs"]
+    aligned = detect_changes(ref, res, poses=d / "poses.json", method="c2c")
+    assert aligned.inputs["alignment"]["method"] == "identity"
+    turned = detect_changes(ref, transform_scan(res, np.linalg.inv(true)), poses=d / "poses.json", method="c2c")
+    info = turned.to_dict()["inputs"]
     assert info["alignment"]["mode"] == "auto" and info["alignment"]["method"] != "identity"
-    t_err, r_err = _error(np.array(info["alignment"]["matrix"]), true, result.reference_points)
+    t_err, r_err = _error(np.array(info["alignment"]["matrix"]), true, turned.reference_points)
     assert t_err < 0.02 and r_err < 0.5
+    assert np.abs(turned.rescan_points - aligned.rescan_points).max() < 0.01
     assert info["up"]["axis"] == "+z"
-    assert "alignment" in result.timings_s
-    for s in score_objects(out, d / "ground_truth"):
-        assert s.iou > 0.5 and s.predicted_change == s.change, s
+    assert "alignment" in turned.timings_s
+    assert turned.summary() == aligned.summary() and aligned.summary()["objects"] > 0
 
 
 # ----------------------------------------------------------------------------------------------
