@@ -36,7 +36,7 @@
    box, above the floor) that its motion explains, but no point of another object, and its
    transform is refined by ICP on the whole object.
 4. **Observed.** A removed (added) object is kept only when the rescan (reference) covers its
-   place: most of its unchanged surroundings (``surround_radius``) must be in the other scan
+   place: most of its surroundings (``surround_radius``) must be in the other scan
    too (``observed_share``, :func:`observed_share`); where the other scan merely ends, the
    object is unobserved, not gone. Nor is it kept when it is a piece cut out of a surface that
    goes on unchanged (``max_continuation``, :func:`continuation_share`): objects go or come
@@ -403,22 +403,14 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
                 change = "removed"
             elif len(ib) and not len(ia):
                 change = "added"
-            if change in ("removed", "added") and config.observed_share > 0:
-                own, own_tree, changed, other_tree, idx = ((ref_points, tree_ref, ref_changed, tree_res, ia)
-                                                           if change == "removed" else
-                                                           (res_points, tree_res, res_changed, tree_ref, ib))
-                if observed_share(own, own_tree, changed, other_tree, idx, config) < config.observed_share:
-                    continue   # the other scan does not cover the place: unobserved, not gone / new
-            if change in ("removed", "added") and config.max_continuation < 1:
+            if change in ("removed", "added"):
                 side = 0 if change == "removed" else 1
                 if side_context[side] is None:
                     side_context[side] = _SideContext(*((ref_points, ref_colors, tree_ref) if side == 0
                                                        else (res_points, res_colors, tree_res)))
-                ctx, own_idx = side_context[side], (ia if side == 0 else ib)
-                if ctx.support[own_idx].mean() > config.max_support_share:
-                    continue   # mostly floor: floor revealed where something stood, or a gap in it
-                if ctx.continuation(own_idx, ref_changed if side == 0 else res_changed) > config.max_continuation:
-                    continue   # a piece cut out of a surface that is still there: a gap, not a change
+                if not side_context[side].whole_change(ia if side == 0 else ib, (ref_changed, res_changed)[side],
+                                                       (tree_res, tree_ref)[side], config):
+                    continue
             score = float(np.mean(absent))
         found.append([change, round(float(np.clip(score, 0, 1)), 4), matrix, ia, ib])
     if config.grow_moved:
@@ -431,22 +423,21 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
     return objects
 
 
-def observed_share(points: np.ndarray, tree: cKDTree, changed: np.ndarray, other_tree: cKDTree,
-                   index: np.ndarray, config: ObjectsConfig) -> float:
-    """Share of a one-sided object's unchanged surroundings that the other scan also holds.
+def observed_share(points: np.ndarray, tree: cKDTree, other_tree: cKDTree, index: np.ndarray,
+                   config: ObjectsConfig) -> float:
+    """Share of a one-sided object's surroundings that the other scan also holds.
 
     An object found on one side only is gone (or new) only where the other scan covers the
     place; where the other scan merely ends (part of the room unscanned, a gap in coverage)
-    it says nothing. The surroundings are this side's unchanged points within
-    ``surround_radius`` (m) of the object's points ``points[index]`` (the floor around it, the
-    wall behind); the share of them with a point of the other scan within ``absent_distance``
-    is returned (1.0 when the object has no unchanged surroundings). points (N, 3) with its
-    cKDTree ``tree``; changed (N,) bool; other_tree: the other scan's cKDTree.
+    it says nothing. The surroundings are this side's other points within ``surround_radius``
+    (m) of the object's points ``points[index]`` (the floor around it, the wall behind); the
+    share of them with a point of the other scan within ``absent_distance`` is returned (1.0
+    when the object has no surroundings). points (N, 3) with its cKDTree ``tree``;
+    other_tree: the other scan's cKDTree.
     """
     sub = points[index][:: max(1, len(index) // 2000)]
     near = tree.query_ball_point(sub, config.surround_radius)
     ring = np.unique(np.concatenate([np.asarray(n, dtype=np.int64) for n in near])) if len(near) else index[:0]
-    ring = ring[~changed[ring]]
     ring = np.setdiff1d(ring, index, assume_unique=True)
     if not len(ring):
         return 1.0
@@ -487,6 +478,20 @@ class _SideContext:
         self.support = support_mask(points)
         sample = points[:: max(1, len(points) // 5000)]
         self.spacing = float(np.median(tree.query(sample, k=2)[0][:, 1]))
+
+    def whole_change(self, index: np.ndarray, changed: np.ndarray, other_tree: cKDTree,
+                     config: ObjectsConfig) -> bool:
+        """Is the one-sided object ``points[index]`` something gone (or new) as a whole, seen by the
+        other scan? Not when the other scan does not cover its place (``observed_share``), when it
+        is mostly support (``max_support_share``), or when it is a piece cut out of a surface that
+        goes on unchanged (``max_continuation``). changed (N,) bool; other_tree: the other scan's."""
+        if config.observed_share > 0 and observed_share(self.points, self.tree, other_tree, index, config) < config.observed_share:
+            return False   # the other scan does not cover the place: unobserved, not gone / new
+        if self.support[index].mean() > config.max_support_share:
+            return False   # mostly floor: floor revealed where something stood, or a gap in it
+        if config.max_continuation < 1 and self.continuation(index, changed) > config.max_continuation:
+            return False   # a piece cut out of a surface that is still there: a gap, not a change
+        return True
 
     def continuation(self, index: np.ndarray, changed: np.ndarray) -> float:
         """Share of a one-sided object's contact with this scan's unchanged points that is the

@@ -1,0 +1,175 @@
+"""The method's fixes for real scans, each on a small crop of a real ScanNet room.
+
+Every test here fails without the fix it names (the figures in the comments were measured
+with and without it). A crop's rescan is the real-scan suite's simulated capture
+(:func:`pipeline.realscan.simulate_rescan`: a different sampling of the same surface, 3-8 mm
+noise, a 0.2-0.5 deg / 1-2 cm misalignment), here without holes or an unscanned part unless
+a test adds them.
+
+The scans come from ``../shared/data`` (not part of the repository); the tests skip, naming
+the missing path, when it is absent.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from pipeline.config import DetectionConfig, ObjectsConfig, ViewsConfig
+from pipeline.detection import detect_initial_changes, drop_specks
+from pipeline.io import point_spacing, transform_points
+from pipeline.objects import extract_objects
+from pipeline.realscan import RescanParams, load_scannet, simulate_rescan
+from pipeline.scan import Scan
+from pipeline.views import generate_views
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+pytestmark = pytest.mark.shared_data
+
+CLEAN = RescanParams(holes=(0, 0), unscanned=(0.0, 0.0))   # sampling, noise and misalignment only
+
+
+def _room(scene: str, centre, half: float):
+    if not (DATA / "scannet_votenet_instances" / f"{scene}_vert.npy").is_file():
+        pytest.skip(f"needs {DATA / 'scannet_votenet_instances'} (shared data is not part of the repository)")
+    room = load_scannet(DATA, scene)
+    crop = np.all(np.abs(room.points[:, :2] - np.asarray(centre)) <= half, axis=1)
+    return room.points[crop], room.colors[crop], room.instance[crop], room.nyu[crop]
+
+
+def _rescan(points, colors, seed=0, params=CLEAN, protect=None):
+    """(points, colors) of a simulated capture of the given scene, misaligned."""
+    idx, info = simulate_rescan(points, colors, np.zeros((0, 3)) if protect is None else protect,
+                                np.random.default_rng(seed), params)
+    return transform_points(info["misalignment"], info["points"]), colors[idx]
+
+
+def _scan(points: np.ndarray, colors: np.ndarray) -> Scan:
+    return Scan(points, colors, None, None, None, "points", point_spacing(points))
+
+
+@pytest.fixture(scope="module")
+def crop():
+    """scene0000_00 cropped to 4 x 4 m: points, colours, instance, NYU40 class."""
+    return _room("scene0000_00", (-2.0, -2.0), 2.0)
+
+
+def _views(points: np.ndarray):
+    return generate_views(points, ViewsConfig(grid_spacing=1.5, yaw_steps=6, max_views=60))
+
+
+def test_step1_unchanged_real_room_is_not_flagged(crop):
+    # the scan point a changed pixel shows is tested, with a tolerance measured on the pair;
+    # testing the back-projected pixel centres with a fixed 4 cm tolerance (the first
+    # implementation) flags 12-20 % of an unchanged real room
+    pts, col, _, _ = crop
+    ref, res = _scan(pts, col), _scan(*_rescan(pts, col))
+    det = detect_initial_changes(ref, res, _views(pts), DetectionConfig())
+    assert det.reference_changed.mean() < 0.01, f"{det.reference_changed.mean():.1%} of an unchanged room flagged"
+    assert det.rescan_changed.mean() < 0.01, f"{det.rescan_changed.mean():.1%} of an unchanged room flagged"
+    # the measured tolerance holds the two samplings' spacing, the noise and the misalignment
+    assert 0.02 < det.tolerance < 0.08
+
+
+TABLE = 7   # NYU40
+
+
+def test_step1_still_finds_a_removed_real_table(crop):
+    pts, col, ins, nyu = crop
+    table = np.bincount(ins[nyu == TABLE]).argmax()          # the largest table of the crop
+    gone = ins == table
+    ref = _scan(pts, col)
+    res = _scan(*_rescan(pts[~gone], col[~gone]))
+    det = detect_initial_changes(ref, res, _views(pts), DetectionConfig())
+    found = det.reference_changed[gone].mean()
+    elsewhere = det.reference_changed[~gone].mean()
+    assert found > 0.6, f"only {found:.0%} of the removed table's points found"
+    assert elsewhere < 0.01
+
+
+def test_drop_specks_keeps_clusters_and_drops_specks():
+    rng = np.random.default_rng(1)
+    blob = rng.uniform(0, 0.3, size=(200, 3))
+    specks = rng.uniform(2, 8, size=(20, 3))            # scattered single points
+    pts = np.concatenate([blob, specks])
+    kept = drop_specks(pts, np.ones(len(pts), dtype=bool), 10)
+    assert kept[:200].all() and not kept[200:].any()
+    assert drop_specks(pts, np.ones(len(pts), dtype=bool), 1).all()
+
+
+# --- step 4: what a one-sided object must be (removed / added) ---------------------------
+
+def _gaps(points: np.ndarray, other: np.ndarray, distance: float = 0.06) -> np.ndarray:
+    """(N,) bool: points with no point of ``other`` within ``distance`` (what step 1 flags)."""
+    return ~np.isfinite(cKDTree(other).query(points, distance_upper_bound=distance)[0])
+
+
+def _one_sided(objects) -> list:
+    return [o for o in objects if o.change in ("removed", "added")]
+
+
+OFF = dict(observed_share=0.0, max_continuation=1.0, max_support_share=1.0)   # the three checks off
+
+
+def _extract(ref, ref_col, res, res_col, **config):
+    ref_changed, res_changed = _gaps(ref, res), _gaps(res, ref)
+    return extract_objects(ref, ref_col, ref_changed, res, res_col, res_changed, [], ObjectsConfig(**config))
+
+
+def test_step4_a_hole_through_real_furniture_is_no_removed_object(crop):
+    # a 0.3 m ball missing from the rescan through the bed: without the check the cut-out
+    # piece is reported removed; its edge is the bed's surface going on (share 0.8-1.0 on
+    # real-quick's holes, 0.4 on truly removed objects)
+    pts, col, ins, nyu = crop
+    bed = pts[ins == np.bincount(ins[nyu == 4]).argmax()]
+    centre = bed[np.argmin(np.abs(bed[:, 2] - 0.5))]
+    res, res_col = _rescan(pts, col)
+    keep = np.linalg.norm(res - centre, axis=1) > 0.3
+    res, res_col = res[keep], res_col[keep]
+    without = _one_sided(_extract(pts, col, res, res_col, **{**OFF, "max_continuation": 1.0}))
+    assert any(np.linalg.norm(o.reference.points.mean(0) - centre) < 0.3 for o in without)
+    kept = _one_sided(_extract(pts, col, res, res_col, **{**OFF, "max_continuation": 0.5}))
+    assert not any(np.linalg.norm(o.reference.points.mean(0) - centre) < 0.3 for o in kept)
+
+
+def test_step4_where_the_rescan_ends_nothing_is_removed(crop):
+    # the rescan misses everything beyond x = -1.5 (part of the room unscanned); step 1 then
+    # flags the surfaces near that edge, and without the check they are reported removed
+    pts, col, _, _ = crop
+    res, res_col = _rescan(pts, col)
+    keep = res[:, 0] > -1.5
+    res, res_col = res[keep], res_col[keep]
+    det = detect_initial_changes(_scan(pts, col), _scan(res, res_col), _views(pts), DetectionConfig())
+
+    def found(**config):
+        return _one_sided(extract_objects(pts, col, det.reference_changed, res, res_col, det.rescan_changed, [],
+                                          ObjectsConfig(**config)))
+    assert found(**OFF)
+    assert not found(**{**OFF, "observed_share": 0.5})
+
+
+def test_step4_a_gap_in_the_real_floor_is_no_removed_object(crop):
+    # the rescan misses a 0.9 m square of floor; flat patches are let through here
+    # (min_thickness 0) so that only the support check can drop it
+    pts, col, _, nyu = crop
+    floor = pts[nyu == 2]
+    centre = floor[np.argmin(np.linalg.norm(floor[:, :2] - np.median(floor[:, :2], axis=0), axis=1))]
+    res, res_col = _rescan(pts, col)
+    keep = np.abs(res[:, :2] - centre[:2]).max(axis=1) > 0.45
+    res, res_col = res[keep], res_col[keep]
+    flat_ok = {**OFF, "min_thickness": 0.0}
+    assert _one_sided(_extract(pts, col, res, res_col, **flat_ok))
+    assert not _one_sided(_extract(pts, col, res, res_col, **{**flat_ok, "max_support_share": 0.3}))
+
+
+def test_support_mask_is_the_real_floor(crop):
+    from pipeline.objects import support_mask
+    pts, _, _, nyu = crop
+    sup = support_mask(pts)
+    assert sup[nyu == 2].mean() > 0.9
+    furniture = ~np.isin(nyu, (0, 1, 2, 22))
+    assert sup[furniture].mean() < 0.15
