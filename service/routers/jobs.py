@@ -77,7 +77,7 @@ def _accepted(job: Job, replayed: bool = False) -> JSONResponse:
              openapi_extra=_form_schema(),
              responses={202: {"description": "Accepted; Location: /v1/jobs/{id}",
                               "headers": {"Location": {"schema": {"type": "string"}}}},
-                        **_problems(400, 401, 413, 415, 422, 429, 503)})
+                        **_problems(400, 401, 408, 413, 415, 422, 429, 503)})
 async def submit(request: Request, caller: Annotated[Caller, Depends(current_caller)],
                  idempotency_key: Annotated[str | None, Header(max_length=200, description=(
                      "Same key + same payload returns the same job; same key + other payload: 422."))] = None):

@@ -307,3 +307,32 @@ def test_generated_webhook_secret_is_private(tmp_path):
     assert value.startswith("whsec_") and stat.S_IMODE(path.stat().st_mode) == 0o600
     os.chmod(path, 0o644)  # made by an older version
     assert webhook_secret(s) == value and stat.S_IMODE(path.stat().st_mode) == 0o600
+
+
+def test_bounded_fuzz_answers_no_5xx_and_keeps_serving(svc, client, done, pair):
+    """300 requests from scripts/chaos.py's generator (headers, multipart, JSON, paths, geometry
+    headers; fixed seed), bounded in count and time: never a 5xx, never a dropped connection."""
+    import random
+    import sys
+
+    from svc_harness import ROOT
+
+    sys.path.insert(0, str(ROOT / "scripts"))
+    from chaos import _fuzz_requests
+
+    rnd = random.Random(7)
+    seen, t_end = {}, time.time() + 120
+    for _ in range(300):
+        if time.time() > t_end:
+            break
+        method, path, headers, body = _fuzz_requests(rnd, pair, done)
+        r = client.request(method, path, headers=headers, content=body, timeout=30)
+        assert r.status_code < 500, (method, path[:100], r.status_code, r.text[:300])
+        if r.status_code >= 400 and method != "HEAD":
+            assert r.headers["content-type"].startswith(PROBLEM), (method, path[:100], r.status_code, r.headers)
+        if r.status_code == 202:
+            client.post(f"/v1/jobs/{r.json()['id']}/cancel")
+        seen[r.status_code] = seen.get(r.status_code, 0) + 1
+    assert sum(seen.values()) >= 100, seen  # the loop ran (bounded by count and time)
+    assert len(seen) >= 4, seen  # and reached several kinds of answer
+    assert client.get("/healthz").status_code == 200
