@@ -18,7 +18,8 @@ by instance labels; the rescan is a simulated capture of the "after" scene, see 
   by 5 cm), resting on the floor, any yaw.
 - ``touching``: one piece stands 0.5-2 cm from a neighbour in the reference (the reference is
   edited: moved next to it) and 0.5-2 cm from another neighbour in the rescan.
-- ``floor-coloured``: the candidate whose mean colour is closest to the floor's is moved.
+- ``floor-coloured``: a candidate whose mean colour is within 0.12 (RGB in [0, 1]) of the
+  floor's mean colour (one of the three closest) is moved.
 - ``mixed``: one piece moved, another removed and one of another room added, in one pair.
 - ``no-change``: nothing edited; only the rescan simulation differs.
 
@@ -84,7 +85,8 @@ STRUCTURE_NYU40 = (1, 2, 22)                 # wall, floor, ceiling
 FLOOR_NYU40 = 2
 MOVABLE_NYU40 = (3, 5, 6, 7, 10, 14, 15, 17, 29, 32, 39)
 BUILD_VERSION = 1                             # bump to rebuild cached cases
-SCENARIO_VERSIONS = {"revisit": 2}            # per scenario (revisit 2: walls' plan-view correlation first)
+# per scenario (revisit 2: walls' plan-view correlation first; floor-coloured 2: within 0.12 of the floor)
+SCENARIO_VERSIONS = {"revisit": 2, "floor-coloured": 2}
 
 
 def build_version(scenario: str) -> int:
@@ -95,6 +97,7 @@ CLEAR_FREE = 0.05      # m: a freely placed object is this far from everything
 CLEAR_NEAR = 0.02      # m: a turned / slid object (it stays among its neighbours)
 MIN_GAP = 0.01         # m: the build-time interpenetration check
 TOUCH_GAP = (0.005, 0.02)
+FLOOR_COLOUR_DISTANCE = 0.12   # floor-coloured: mean RGB (in [0, 1]) within this of the floor's mean
 
 
 class DataAbsent(Exception):
@@ -520,7 +523,7 @@ _PLAN = {
     "added": ["scene0001_01", "scene0002_01", "scene0003_00", "scene0005_00", "scene0007_00", "scene0006_01"],
     "touching": ["scene0001_00", "scene0001_01", "scene0002_01", "scene0004_00", "scene0005_00", "scene0008_00",
                  "scene0002_00", "scene0005_01"],
-    "floor-coloured": ["scene0000_01", "scene0001_00", "scene0003_02", "scene0005_01", "scene0008_00", "scene0009_02"],
+    "floor-coloured": ["scene0002_01", "scene0001_00", "scene0004_00", "scene0005_01", "scene0008_00", "scene0005_00"],
     "mixed": ["scene0000_02", "scene0002_00", "scene0001_01", "scene0006_00", "scene0008_00", "scene0009_00"],
     "no-change": ["scene0001_01", "scene0004_00", "scene0005_00", "scene0007_00", "scene0009_01", "scene0006_01"],
     "kitchen-no-change": ["7scenes-kitchen"],
@@ -685,7 +688,9 @@ def build_semireal(root: Path, scenario: str, room_name: str, seed: int, folder:
             pool = [i for i in cands if i not in used]
             if change == "floor-coloured":
                 dist = [np.linalg.norm(room.colors[room.instance == i].mean(0) - ref.floor_colour) for i in pool]
-                pool = [pool[k] for k in np.argsort(dist)[:3]]
+                pool = [pool[k] for k in np.argsort(dist)[:3] if dist[k] <= FLOOR_COLOUR_DISTANCE]
+                if not pool:
+                    raise BuildError(f"{room_name}: no furniture of the floor's colour")
                 info["colour_distance"] = round(float(np.min(dist)), 3)
             if change == "removed":
                 inst = pool[int(rng.integers(min(3, len(pool))))]
