@@ -55,6 +55,9 @@ class Settings(BaseSettings):
         3.0, gt=0, le=30, description="Submitting to the broker gives up after this (503 broker_unavailable).")
     body_timeout_s: float = Field(
         30.0, gt=0, description="An upload that sends nothing for this long is answered 408 and dropped.")
+    body_min_rate: float = Field(
+        1024.0, ge=0, description="Past OCM_BODY_TIMEOUT_S, an upload averaging fewer bytes/s than this is answered "
+        "408 (0: no minimum).")
     max_concurrent_uploads: int = Field(
         64, ge=1, description="Uploads streamed at once per API process; more are answered 503 at once.")
     metrics_token: str | None = Field(

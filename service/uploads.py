@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -174,7 +175,10 @@ class _Collector:
 
 
 async def parse_job_upload(request: Request, staging: Path, max_bytes: int,
-                           body_timeout_s: float = 30.0) -> ParsedUpload:
+                           body_timeout_s: float = 30.0, min_rate: float = 0.0) -> ParsedUpload:
+    """Parse the multipart body as it streams in. 408 when nothing arrives for body_timeout_s, or
+    when, past body_timeout_s, the body has come at less than min_rate bytes/s on average (a
+    client trickling a byte now and then holds a slot as long as a stalled one)."""
     ctype, opts = parse_options_header(request.headers.get("content-type", ""))
     if ctype != b"multipart/form-data":
         raise Problem(415, "POST /v1/jobs takes multipart/form-data.", "unsupported_media_type")
@@ -193,6 +197,7 @@ async def parse_job_upload(request: Request, staging: Path, max_bytes: int,
     callbacks = {k: getattr(col, k) for k in ("on_part_begin", "on_part_data", "on_part_end", "on_header_field",
                                               "on_header_value", "on_header_end", "on_headers_finished")}
     stream = request.stream()
+    t0, received = time.monotonic(), 0
     try:
         parser = MultipartParser(boundary, callbacks)
         while True:
@@ -204,6 +209,11 @@ async def parse_job_upload(request: Request, staging: Path, max_bytes: int,
                 raise Problem(408, f"The upload sent nothing for {body_timeout_s:g} s.", "request_timeout",
                               {"Connection": "close"})
             if chunk:
+                received += len(chunk)
+                elapsed = time.monotonic() - t0
+                if min_rate and elapsed > body_timeout_s and received < min_rate * elapsed:
+                    raise Problem(408, f"The upload comes in at {received / elapsed:.0f} bytes/s, below "
+                                  f"{min_rate:g} bytes/s.", "request_timeout", {"Connection": "close"})
                 parser.write(chunk)
         parser.finalize()
     except Problem as e:

@@ -108,7 +108,8 @@ async def _submit(request: Request, caller: Caller, idempotency_key: str | None,
     staging = await run_in_threadpool(storage.new_upload_dir)
     committed = False
     try:
-        parsed = await parse_job_upload(request, staging, settings.max_upload_bytes, settings.body_timeout_s)
+        parsed = await parse_job_upload(request, staging, settings.max_upload_bytes, settings.body_timeout_s,
+                                        settings.body_min_rate)
         for req in ("reference", "rescan"):
             if req not in parsed.files:
                 raise Problem(422, f"The file {req!r} is required.", "missing_field", field=req)

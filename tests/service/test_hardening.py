@@ -336,3 +336,27 @@ def test_bounded_fuzz_answers_no_5xx_and_keeps_serving(svc, client, done, pair):
     assert sum(seen.values()) >= 100, seen  # the loop ran (bounded by count and time)
     assert len(seen) >= 4, seen  # and reached several kinds of answer
     assert client.get("/healthz").status_code == 200
+
+
+def test_a_trickling_upload_is_408_once_past_the_idle_timeout(svc):
+    """A byte every 0.5 s never trips the idle timeout; past it, the average rate (under
+    OCM_BODY_MIN_RATE, 1024 bytes/s by default) does."""
+    s = _stalled_upload(svc.base_url, svc.key)
+    try:
+        t0 = time.monotonic()
+        s.settimeout(0.5)
+        answer = b""
+        while time.monotonic() - t0 < BODY_TIMEOUT + 8 and b"\r\n\r\n" not in answer:
+            try:
+                s.sendall(b"x")
+            except OSError:
+                break
+            try:
+                answer += s.recv(65536)
+            except socket.timeout:
+                pass
+        took = time.monotonic() - t0
+        assert answer.startswith(b"HTTP/1.1 408"), answer[:200]
+        assert BODY_TIMEOUT <= took < BODY_TIMEOUT + 4, took
+    finally:
+        s.close()
