@@ -16,7 +16,7 @@ N_JOBS = 20
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_twenty_parallel_jobs_all_succeed_with_correct_results(deployment_factory, pair, cli_result):
-    d = deployment_factory("sqlite")
+    d = deployment_factory("sqlite", OCM_METRICS_TOKEN="parallel-metrics-token")
     d.start_api()
     d.start_worker(concurrency=2)
     key = d.new_key("parallel")
@@ -39,5 +39,5 @@ def test_twenty_parallel_jobs_all_succeed_with_correct_results(deployment_factor
             assert comparable(c.get(f"/v1/jobs/{jid}/result").json()) == expected
         listed = c.get("/v1/jobs", params={"status": "succeeded", "limit": 100}).json()["items"]
         assert len(listed) == N_JOBS
-        metrics = c.get("/metrics").text
+        metrics = c.get("/metrics", headers={"Authorization": "Bearer parallel-metrics-token"}).text
         assert 'ocm_jobs{status="succeeded"} 20.0' in metrics
