@@ -130,7 +130,7 @@ def claim(db_url: str, job_id: str, max_attempts: int, worker: str, heartbeat_ti
         job = s.get(Job, job_id)
         if job is None or job.status in FINAL_STATES:
             return Claim.SKIP, job
-        status, attempts, seen = job.status, job.attempts, last_sign_of_life(job)
+        status, attempts = job.status, job.attempts
     if status == RUNNING and not is_orphaned(job, heartbeat_timeout_s) and not (
             worker_gone is not None and job.worker and worker_gone(job.worker)):
         return Claim.SKIP, job

@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import shutil
 import signal
-import socket
-import subprocess
 import time
 from datetime import timedelta
 
@@ -26,7 +24,7 @@ from sqlalchemy import update
 
 from service import jobstore
 from service.db import Job, session_scope, utcnow
-from service.queue import enqueue_job, job_ids_in_broker
+from service.queue import job_ids_in_broker
 from service.reconcile import reconcile
 from svc_harness import REDIS_URL, Proc, free_port, submit, wait_final, wait_for
 
