@@ -175,3 +175,23 @@ def test_webhook_signed_and_retried(svc, client, pair):
         assert len(hook.calls) == 2  # delivered: no more attempts
     finally:
         hook.close()
+
+
+def test_binary_pcd_inputs_run_to_the_end(client, pair, tmp_path):
+    """Binary and binary_compressed PCD (documented inputs, once refused with 415) are accepted and run."""
+    import open3d as o3d
+
+    out = {}
+    for name, compressed in (("reference", False), ("rescan", True)):
+        cloud = o3d.io.read_point_cloud(pair[name])
+        path = tmp_path / f"{name}.pcd"
+        assert o3d.io.write_point_cloud(str(path), cloud, write_ascii=False, compressed=compressed)
+        head = path.read_bytes()[:400]
+        assert (b"DATA binary_compressed" if compressed else b"DATA binary\n") in head
+        out[name] = path
+    r = submit(client, {**pair, **out})
+    assert r.status_code == 202, r.text
+    assert {r.json()["inputs"][k]["kind"] for k in ("reference", "rescan")} == {"pcd"}
+    job = wait_final(client, r.json()["id"])
+    assert job["status"] == "succeeded", job
+    assert job["summary"]["objects"] >= 1
