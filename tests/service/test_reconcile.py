@@ -42,9 +42,9 @@ def _drop_messages(queue: str) -> None:
     redis.Redis.from_url(REDIS_URL).delete(queue)
 
 
-@pytest.fixture(scope="module")
-def svc(deployment_factory):
-    d = deployment_factory("sqlite", **QUICK)
+@pytest.fixture(scope="module", params=["sqlite", "postgresql"])
+def svc(request, deployment_factory):
+    d = deployment_factory(request.param, **QUICK)
     d.start_api()
     d.key = d.new_key("rec")
     return d
