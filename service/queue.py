@@ -28,6 +28,14 @@ def enqueue_job(broker_url: str, queue: str, job_id: str, timeout_s: float = 3.0
                                                             "interval_step": 0.2, "interval_max": 0.5})
 
 
+def enqueue_webhook(broker_url: str, queue: str, job_id: str, status: str, timeout_s: float = 3.0) -> None:
+    """Have a worker deliver the job's webhook (for a job ended outside a worker: an orphan cancelled)."""
+    producer(broker_url, timeout_s).send_task(DELIVER_WEBHOOK, args=[job_id, f"msg_{job_id}_{status}", 1],
+                                              queue=queue + ".webhooks", retry=True,
+                                              retry_policy={"max_retries": 1, "interval_start": 0.1,
+                                                            "interval_step": 0.2, "interval_max": 0.5})
+
+
 def broker_ping(broker_url: str, queue: str) -> int | None:
     """Queue depth when the broker answers (Redis), else raises."""
     if broker_url.startswith(("redis://", "rediss://", "unix://")):

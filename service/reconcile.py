@@ -22,7 +22,7 @@ import logging
 import threading
 
 from service import jobstore
-from service.queue import enqueue_job, job_ids_in_broker
+from service.queue import enqueue_job, enqueue_webhook, job_ids_in_broker
 from service.settings import Settings
 
 log = logging.getLogger("ocm.reconcile")
@@ -35,6 +35,8 @@ def reconcile(settings: Settings) -> dict:
         if job.cancel_requested:
             if jobstore.cancel_orphan(db, job.id, settings.heartbeat_timeout_s):
                 report["cancelled_orphans"] += 1
+                if job.callback_url:
+                    enqueue_webhook(settings.broker_url, settings.queue, job.id, "cancelled", settings.broker_timeout_s)
             continue
         if jobstore.requeue(db, job):
             enqueue_job(settings.broker_url, settings.queue, job.id, settings.broker_timeout_s)

@@ -26,7 +26,7 @@ from service.jsondepth import TooDeep, check_depth
 from service.auth import Caller, current_caller
 from service.db import FINAL_STATES, QUEUED, RUNNING, SUCCEEDED, Job, new_id, session_scope, utcnow
 from service.problems import PROBLEM_JSON, Problem
-from service.queue import enqueue_job
+from service.queue import enqueue_job, enqueue_webhook
 from service.schemas import Job as JobOut, JobForm, JobList, ProblemDetail
 from service.uploads import parse_job_upload
 
@@ -278,8 +278,14 @@ def cancel_job(request: Request, job_id: JobId, caller: Annotated[Caller, Depend
     if job.status in FINAL_STATES:
         raise Problem(409, f"The job is already {job.status}.", "job_final")
     # a running job whose worker is gone (no heartbeat) is cancelled at once: nobody would see the flag
-    if not jobstore.cancel_orphan(db_url, job_id, settings.heartbeat_timeout_s) and \
-            jobstore.request_cancel(db_url, job_id) is None:
+    if jobstore.cancel_orphan(db_url, job_id, settings.heartbeat_timeout_s):
+        if job.callback_url:  # no worker will end it, so none would send its webhook
+            try:
+                enqueue_webhook(settings.broker_url, settings.queue, job_id, "cancelled", settings.broker_timeout_s)
+            except Exception as e:
+                log.warning("could not queue the cancelled job's webhook: %s", type(e).__name__,
+                            extra={"job_id": job_id})
+    elif jobstore.request_cancel(db_url, job_id) is None:
         job = jobstore.get(db_url, job_id)
         raise Problem(409, f"The job is already {job.status if job else 'gone'}.", "job_final")
     return JSONResponse(jobstore.to_out(jobstore.get(db_url, job_id)).model_dump(mode="json"), status_code=202)

@@ -13,6 +13,7 @@ gone (real Redis, real database, real API process, real worker processes).
 
 from __future__ import annotations
 
+import json
 import shutil
 import signal
 import time
@@ -123,8 +124,15 @@ def test_cancel_and_delete_of_a_job_whose_worker_is_gone(svc, client, pair):
     for j in (a, b):
         _set(svc.db_url, j, status="running", attempts=1, attempt_started_at=old, heartbeat_at=old)
     _set(svc.db_url, c, status="running", attempts=1, attempt_started_at=old, heartbeat_at=utcnow())
+    _set(svc.db_url, a, callback_url="http://93.184.216.34/hook")  # never called here: no worker runs
+    hooks = redis.Redis.from_url(REDIS_URL)
+    hooks.delete(svc.queue + ".webhooks")
     r = client.post(f"/v1/jobs/{a}/cancel")
     assert r.status_code == 202 and r.json()["status"] == "cancelled" and r.json()["finished_at"]
+    # no worker will end it, so its webhook is handed to the workers' webhook queue
+    msgs = [json.loads(m) for m in hooks.lrange(svc.queue + ".webhooks", 0, -1)]
+    assert [m["headers"]["task"] for m in msgs] == ["ocm.deliver_webhook"] and a in msgs[0]["headers"]["argsrepr"]
+    hooks.delete(svc.queue + ".webhooks")
     assert client.delete(f"/v1/jobs/{b}").status_code == 204
     assert client.get(f"/v1/jobs/{b}").status_code == 404
     # a live one: cancel is a flag, DELETE waits
