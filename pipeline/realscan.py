@@ -85,8 +85,9 @@ STRUCTURE_NYU40 = (1, 2, 22)                 # wall, floor, ceiling
 FLOOR_NYU40 = 2
 MOVABLE_NYU40 = (3, 5, 6, 7, 10, 14, 15, 17, 29, 32, 39)
 BUILD_VERSION = 1                             # bump to rebuild cached cases
-# per scenario (revisit 2: walls' plan-view correlation first; floor-coloured 2: within 0.12 of the floor)
-SCENARIO_VERSIONS = {"revisit": 2, "floor-coloured": 2}
+# per scenario (revisit 2: walls' plan-view correlation first; floor-coloured 2: within 0.12 of the
+# floor; touching 2: partners among the candidates found once)
+SCENARIO_VERSIONS = {"revisit": 2, "floor-coloured": 2, "touching": 2}
 
 
 def build_version(scenario: str) -> int:
@@ -642,13 +643,12 @@ def build_semireal(root: Path, scenario: str, room_name: str, seed: int, folder:
         done = False
         for inst in cands[:6]:
             m = ref.mask(inst)
-            partners = [p for p in candidates(room, ref.floor) if p != inst
+            partners = [p for p in cands if p != inst
                         and np.linalg.norm(ref.points[ref.mask(p)].mean(0) - ref.points[m].mean(0)) < 4.0]
             for p in partners[:4]:
                 t_ref = place_touching(ref, m, ref.mask(p), rng)
                 if t_ref is None:
                     continue
-                after = _scene_copy(ref)
                 _move(ref, inst, t_ref, -1, ref.mask(p))
                 ref.label[:] = -1
                 for q in [x for x in partners if x != p][:4] + [p]:
@@ -668,6 +668,7 @@ def build_semireal(root: Path, scenario: str, room_name: str, seed: int, folder:
                 if done:
                     break
                 ref = Scene(room)          # this partner gave no rescan pose: start again
+                ref.instance = room.instance.copy()
             if done:
                 break
         if not done:
@@ -705,7 +706,6 @@ def build_semireal(root: Path, scenario: str, room_name: str, seed: int, folder:
                     motion = place_moved(after, after.mask(inst), mode, rng)
                 except BuildError:
                     continue
-                m = after.mask(inst)
                 objs.append({"change": "moved", "ref": room.points[room.instance == inst],
                              "ref_col": room.colors[room.instance == inst], "motion": motion})
                 _move(after, inst, motion, label)
