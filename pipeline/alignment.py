@@ -13,9 +13,9 @@ their static majority:
     robust point-to-plane ICP (Open3D, Tukey kernel) from the current pose, twice (coarse,
     then fine correspondence distance). The Tukey kernel gives zero weight to residuals
     beyond its width, so moved furniture does not pull the fit. A refinement that moves no
-    point of the scan by more than ``keep_motion``, or that puts fewer rescan points within
-    ``tight_distance`` of the reference than the current pose does, is not applied: scans that
-    already agree within noise keep the identity exactly.
+    point of the scan by more than ``keep_motion``, or that does not lower the truncated
+    point-to-plane cost (residuals capped at ``tight_distance``) of the current pose, is not
+    applied: scans that already agree within noise keep the identity exactly.
 ``auto`` (default)
     the refinement from the current pose; when it converges with at least
     ``agree_overlap`` overlap and a small correction the scans already agree and that is
@@ -540,8 +540,17 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
         return max(overlap_share(ref_tree, res_tree, ref_probe, res_probe, res_probe_normals, up_ref.vector, m,
                                  cfg.overlap_distance))
 
-    def tight_fit(m):   # share of the ICP's rescan points within 2 cm of the reference
-        return float(_REG.evaluate_registration(src, ref, cfg.tight_distance, m).fitness)
+    ref_normals = np.asarray(ref.normals)
+    src_xyz = np.asarray(src.points)
+
+    def fit_cost(m):    # the truncated point-to-plane cost of the ICP's rescan points (m^2)
+        q = transform_rigid(m, src_xyz)
+        d, j = ref_tree.query(q, distance_upper_bound=cfg.tight_distance)
+        r = np.full(len(q), cfg.tight_distance)
+        hit = np.isfinite(d)
+        r[hit] = np.minimum(np.abs(np.einsum("ij,ij->i", q[hit] - ref_xyz[j[hit]], ref_normals[j[hit]])),
+                            cfg.tight_distance)
+        return float(np.mean(r ** 2))
 
     def fit_stats(m):
         ev = _REG.evaluate_registration(src, ref, 0.5 * cfg.icp_distance, m)
@@ -593,7 +602,7 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
         if other:
             margin = float(np.clip((1.0 - other[0][2] / max(best[2], 1e-9)) / 0.25, 0.0, 1.0))
     name, m, ov = candidates[0]
-    if name == "icp" and (max_motion(m, res_xyz) <= cfg.keep_motion or tight_fit(m) < tight_fit(eye)):
+    if name == "icp" and (max_motion(m, res_xyz) <= cfg.keep_motion or fit_cost(m) >= fit_cost(eye)):
         name, m, ov = "identity", eye, ov_eye   # a refinement that fits no closer is not applied
     fit, rmse = fit_stats(m)
     conf = _confidence(ov, cfg) * margin

@@ -63,8 +63,8 @@ class AlignmentConfig(_Strict):
     keep_motion: float = Field(
         0.005, ge=0, description="A refinement moving no point of the scan more than this (m) is not applied: "
         "scans that agree within noise keep the identity exactly.")
-    tight_distance: float = Field(0.02, gt=0, description="A refinement is applied only when it puts at least as "
-                                  "many rescan points within this (m) of the reference as the current pose.")
+    tight_distance: float = Field(0.03, gt=0, description="A refinement is applied only when it lowers the mean "
+                                  "squared point-to-plane residual of the rescan, residuals capped at this (m).")
     min_overlap: float = Field(0.35, gt=0, le=1, description="Below this overlap after the best alignment the "
                                "run is refused (alignment_failed): revisits of one real room overlap by 0.45-0.96, "
                                "different rooms by at most 0.27.")
