@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from .metrics import aggregate, evaluate_pair, load_objects
+from .metrics import aggregate, load_objects
 from .pipeline import DEFAULT_METHODS, METHODS
 
 BENCH_VIEWS = 48       # poses per synthetic pair (the synth default is 80): a bench pair in about a minute
@@ -169,13 +169,8 @@ def evaluate_case(pred: list, gt_dir: Path) -> dict:
     """The evaluation of predicted objects against a case's ground_truth folder: on structure
     (:func:`pipeline.metrics.evaluate_structure_pair`) when it holds ``structure_reference.ply``
     (a real revisit without change labels), else :func:`pipeline.metrics.evaluate_pair`."""
-    gt_dir = Path(gt_dir)
-    if (gt_dir / "structure_reference.ply").is_file():
-        from .io import read_points_ply
-        from .metrics import evaluate_structure_pair
-        return evaluate_structure_pair(pred, read_points_ply(gt_dir / "structure_reference.ply"),
-                                       read_points_ply(gt_dir / "structure_rescan.ply"))
-    return evaluate_pair(pred, load_objects(gt_dir))
+    from .metrics import evaluate_against
+    return evaluate_against(pred, gt_dir)
 
 
 def descriptor_cost(timings_s: dict, inputs: dict) -> dict:

@@ -398,10 +398,22 @@ def aggregate(pair_results: list[dict]) -> dict:
     return _metrics_from_counts([p["counts"] for p in pair_results])
 
 
+def evaluate_against(pred: list[EvalObject], truth_dir: str | Path, voxel: float = 0.1,
+                     point_tolerance: float = 0.01) -> dict:
+    """Predicted objects against a ground-truth folder: on structure
+    (:func:`evaluate_structure_pair`) when the folder holds ``structure_reference.ply`` and
+    ``structure_rescan.ply`` (a real revisit without change labels), else :func:`evaluate_pair`."""
+    truth_dir = Path(truth_dir)
+    if (truth_dir / "structure_reference.ply").is_file():
+        return evaluate_structure_pair(pred, read_points_ply(truth_dir / "structure_reference.ply"),
+                                       read_points_ply(truth_dir / "structure_rescan.ply"))
+    return evaluate_pair(pred, load_objects(truth_dir), voxel, point_tolerance)
+
+
 def evaluate(result_dir: str | Path, truth_dir: str | Path, voxel: float = 0.1,
              point_tolerance: float = 0.01) -> dict:
-    """:func:`evaluate_pair` of two result folders."""
-    return evaluate_pair(load_objects(result_dir), load_objects(truth_dir), voxel, point_tolerance)
+    """The evaluation of a result folder against a ground-truth folder (:func:`evaluate_against`)."""
+    return evaluate_against(load_objects(result_dir), truth_dir, voxel, point_tolerance)
 
 
 METRIC_NAMES = {

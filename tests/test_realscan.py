@@ -188,3 +188,20 @@ def test_xy_shift_finds_the_offset_of_two_plans():
                             np.c_[np.full(300, 5.0), rng.uniform(0, 1.5, 300)]])
     rescan = walls[rng.random(len(walls)) < 0.7] - [0.35, -0.6]
     assert np.allclose(xy_shift(walls, rescan), [0.35, -0.6], atol=0.051)
+
+
+def test_default_methods_and_structure_folders(tmp_path):
+    from pipeline.bench import default_methods, evaluate_case
+    from pipeline.io import write_points_ply
+    from pipeline.semireal import _gt_dict
+    assert default_methods("real") == default_methods("real-quick") == ["ours", "palazzolo", "taneja", "c2c"]
+    assert "c2c" in default_methods("full") and "gt-transforms" in default_methods("full")
+    # a ground-truth folder with structure points is scored on structure (a real revisit)
+    floor = np.c_[np.random.default_rng(0).uniform(0, 2, (500, 2)), np.zeros(500)]
+    write_points_ply(tmp_path / "structure_reference.ply", floor)
+    write_points_ply(tmp_path / "structure_rescan.ply", floor)
+    (tmp_path / "result.json").write_text(json.dumps(_gt_dict([])))
+    e = evaluate_case([EvalObject("added", None, None, floor[:50])], tmp_path)
+    assert e["structure_share"] == pytest.approx(0.5 * np.mean(np.min(np.linalg.norm(
+        floor[:, None, :] - floor[None, :50, :], axis=2), axis=1) <= 0.02), abs=1e-9)
+    assert e["mean_iou"] is None and e["fp_objects"] is None
