@@ -434,5 +434,5 @@ METRIC_NAMES = {
     "nochange_false_objects": "no-change pairs: false objects per pair",
     "nochange_false_volume_m3": "no-change pairs: false volume per pair (m^3)",
     "nochange_clean_share": "no-change pairs: share with no false object > 0.02 m^3",
-    "structure_share": "structure-scored pairs: share of wall/floor/ceiling points within 2 cm of an object",
+    "structure_share": "revisits: share of structure points within 2 cm of an object",
 }
