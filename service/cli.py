@@ -34,8 +34,11 @@ def _serve(argv: list[str]) -> int:
         mp.mkdir(parents=True)
         os.environ["PROMETHEUS_MULTIPROC_DIR"] = str(mp)
     try:
+        from service.httpproto import PROTOCOL
+
         uvicorn.run("service.app:create_app", factory=True, host=args.host, port=args.port, workers=args.workers,
-                    log_level=args.log_level, proxy_headers=True, access_log=False, log_config=None)
+                    log_level=args.log_level, proxy_headers=True, access_log=False, log_config=None,
+                    http=PROTOCOL)
     finally:
         if args.workers > 1 and os.environ.get("PROMETHEUS_MULTIPROC_DIR", "").endswith(f".metrics-{os.getpid()}"):
             shutil.rmtree(os.environ["PROMETHEUS_MULTIPROC_DIR"], ignore_errors=True)

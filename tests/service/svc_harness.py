@@ -129,8 +129,9 @@ class Deployment:
 
     def start_api(self) -> str:
         port = free_port()
-        self.api = Proc([PY, "-m", "uvicorn", "service.app:create_app", "--factory", "--host", "127.0.0.1",
-                         "--port", str(port), "--no-access-log"], self.env, self.tmp / f"api-{port}.log")
+        # `ocm serve`, as deployed (uvicorn with the service's HTTP protocol: problem+json 400s)
+        self.api = Proc([PY, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(port)], self.env,
+                        self.tmp / f"api-{port}.log")
         self.procs.append(self.api)
         self.base_url = f"http://127.0.0.1:{port}"
 

@@ -360,3 +360,26 @@ def test_a_trickling_upload_is_408_once_past_the_idle_timeout(svc):
         assert BODY_TIMEOUT <= took < BODY_TIMEOUT + 4, took
     finally:
         s.close()
+
+
+def test_unparsable_requests_are_400_problem_json(svc):
+    """Requests the HTTP parser itself refuses (ocm serve's protocol answers them, not the app)."""
+    host, port = svc.base_url.rsplit("//", 1)[1].split(":")
+    for raw in (b"GET /v1/jobs\xff HTTP/1.1\r\nHost: x\r\n\r\n",
+                b"POST /v1/jobs HTTP/1.1\r\nHost: x\r\nContent-Length: -1\r\n\r\n",
+                b"POST /v1/jobs HTTP/1.1\r\nHost: x\r\nContent-Length: 99999999999999999999\r\n\r\n"):
+        with socket.create_connection((host, int(port)), timeout=10) as s:
+            s.sendall(raw)
+            data = b""
+            while True:
+                chunk = s.recv(65536)
+                if not chunk:
+                    break
+                data += chunk
+        head, _, body = data.partition(b"\r\n\r\n")
+        assert head.startswith(b"HTTP/1.1 400"), data[:200]
+        assert b"content-type: application/problem+json" in head.lower(), head
+        problem = json.loads(body)
+        assert problem["status"] == 400 and problem["code"] == "bad_http_request"
+    with svc.client(None) as c:
+        assert c.get("/healthz").status_code == 200
