@@ -103,6 +103,19 @@ def robust_extent(points: np.ndarray) -> float:
     return float(np.linalg.norm(hi - lo))
 
 
+def unit_spacing(spacing: float, vertices: np.ndarray | None = None, triangles: np.ndarray | None = None) -> float:
+    """The scan's spacing in its file's units, for the units check: a mesh's median triangle
+    edge length (its working points are sampled at the configured spacing whatever the units,
+    so their spacing says nothing about them), else the point spacing ``spacing``.
+    vertices (V, 3), triangles (F, 3) int."""
+    if vertices is None or triangles is None or len(triangles) == 0:
+        return float(spacing)
+    tri = triangles[:: max(1, len(triangles) // 20000)]
+    edges = np.linalg.norm(vertices[tri[:, 0]] - vertices[tri[:, 1]], axis=1)
+    edges = edges[edges > 0]
+    return float(np.median(edges)) if len(edges) else float(spacing)
+
+
 def check_units(ref_points: np.ndarray, res_points: np.ndarray, ref_spacing: float, res_spacing: float,
                 cfg: AlignmentConfig) -> None:
     """Raise ``units_mismatch`` when the rescan looks like it is in other units than the reference.
@@ -115,7 +128,7 @@ def check_units(ref_points: np.ndarray, res_points: np.ndarray, ref_spacing: flo
     (smaller extent, same spacing) never matches.
 
     ref_points, res_points : (N, 3), (M, 3) working points; ref_spacing, res_spacing : their
-    point spacings (same units as the points).
+    spacings in the files' units (:func:`unit_spacing`).
     """
     e_ref, e_res = robust_extent(ref_points), robust_extent(res_points)
     if e_ref <= 0 or e_res <= 0:

@@ -23,7 +23,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from .alignment import Alignment, UpEstimate, align_scans, up_from_poses
+from .alignment import Alignment, UpEstimate, align_scans, unit_spacing, up_from_poses
 from .config import PipelineConfig
 from .detection import detect_initial_changes, render_depths
 from .errors import InputError
@@ -194,8 +194,9 @@ class _Run:
         ta = time.perf_counter()
         self.stage_time["load"] = ta - t0
         prog.stage("alignment")   # from the given transform, if any; never moves the reference
-        self.alignment: Alignment = align_scans(self.ref.points, res.points, cfg.alignment, self.ref.spacing,
-                                                res.spacing)
+        self.alignment: Alignment = align_scans(self.ref.points, res.points, cfg.alignment,
+                                                unit_spacing(self.ref.spacing, self.ref.vertices, self.ref.triangles),
+                                                unit_spacing(res.spacing, res.vertices, res.triangles))
         if self.alignment.method not in ("identity", "off"):
             res = transform_scan(res, self.alignment.matrix)
         self.rescan_to_reference = self.alignment.matrix @ given   # the whole transform applied

@@ -526,7 +526,8 @@ _PLAN = {
                  "scene0002_00", "scene0005_01"],
     "floor-coloured": ["scene0002_01", "scene0001_00", "scene0004_00", "scene0005_01", "scene0008_00", "scene0005_00"],
     "mixed": ["scene0000_02", "scene0002_00", "scene0001_01", "scene0006_00", "scene0008_00", "scene0009_00"],
-    "no-change": ["scene0001_01", "scene0004_00", "scene0005_00", "scene0007_00", "scene0009_01", "scene0006_01"],
+    "no-change": ["scene0001_01", "scene0004_00", "scene0005_00", "scene0007_00", "scene0009_01", "scene0006_01",
+                  "3rscan-1"],
     "kitchen-no-change": ["7scenes-kitchen"],
     # scene0001_00/01 is left out: it does not align (best fitness 0.31-0.45 at 5 cm, walls 0.25 m off)
     "revisit": ["scene0000_00+scene0000_01", "scene0000_01+scene0000_02", "scene0002_00+scene0002_01",

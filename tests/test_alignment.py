@@ -132,6 +132,20 @@ def test_rescan_in_other_units_is_refused_naming_the_factor(synth_scans, factor)
     assert f"factor {factor}" in str(exc.value)
 
 
+def test_centimetre_mesh_rescan_is_refused():
+    """A mesh's working points are sampled at the configured spacing in any units: the check
+    uses its triangle edges."""
+    from pipeline import detect_changes
+    pair = make_pair(0, SynthConfig())
+    r, s = pair.reference, pair.rescan
+    ref = scan_from_arrays(r.points, r.colors, r.triangles)
+    res_cm = scan_from_arrays(s.points * 100.0, s.colors, s.triangles)
+    assert res_cm.spacing == ref.spacing          # the sample spacing says nothing about units
+    with pytest.raises(InputError) as exc:
+        detect_changes(ref, res_cm)
+    assert exc.value.code == "units_mismatch" and "factor 100" in str(exc.value)
+
+
 def test_partial_rescan_is_not_a_units_mismatch(synth_scans):
     ref, res = synth_scans
     x = res.points[:, 0]
