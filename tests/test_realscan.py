@@ -205,3 +205,23 @@ def test_default_methods_and_structure_folders(tmp_path):
     assert e["structure_share"] == pytest.approx(0.5 * np.mean(np.min(np.linalg.norm(
         floor[:, None, :] - floor[None, :50, :], axis=2), axis=1) <= 0.02), abs=1e-9)
     assert e["mean_iou"] is None and e["fp_objects"] is None
+
+
+@pytest.mark.shared_data
+def test_touching_case_touches_in_the_reference(tmp_path):
+    """The reference of a touching pair (real points, no noise): the object's points come within
+    0.5-2 cm of another non-floor point, never closer."""
+    from scipy.spatial import cKDTree
+    from pipeline.realscan import FLOOR_NYU40, FloorModel, build_case, load_scannet
+    _need(DATA / "scannet_votenet_instances" / "scene0008_00_vert.npy")
+    build_case(DATA, "touching", "scene0008_00", 7039, tmp_path)
+    gt = json.loads((tmp_path / "ground_truth" / "result.json").read_text())
+    (o,) = gt["objects"]
+    obj = read_points_ply(tmp_path / "ground_truth" / o["reference"]["points"])
+    ref = read_points_ply(tmp_path / "reference.ply")
+    room = load_scannet(DATA, "scene0008_00")
+    floor = FloorModel(room.points[room.nyu == FLOOR_NYU40])
+    mine = cKDTree(obj).query(ref)[0] < 1e-4
+    other = ref[~mine & (ref[:, 2] > floor.height(ref[:, :2]) + 0.03)]
+    gap = cKDTree(other).query(obj)[0].min()
+    assert 0.005 - 1e-4 <= gap <= 0.02 + 1e-4
