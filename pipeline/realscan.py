@@ -25,8 +25,9 @@ by instance labels; the rescan is a simulated capture of the "after" scene, see 
 
 Furniture ("candidates"): instances of NYU40 cabinet, chair, sofa, table, bookshelf, desk,
 shelves, dresser, box, night stand or other furniture with at least 150 points, a bounding-box
-diagonal of 0.3-2.2 m, the lowest point within 12 cm of the floor below it, and nothing
-resting on top of it (no other non-structure point above its top within its footprint). Where an
+diagonal of 0.3-2.2 m and the lowest point within 12 cm of the floor below it. What stands on a
+piece (whole instances and unannotated points above it within its footprint) is carried with it
+as part of the object; a piece under part of something larger is not a candidate. Where an
 object stood, the floor is filled (:func:`pipeline.semireal.floor_fill`, in the local floor
 colour, at the local floor height) where the scan had no floor point. Every placed or moved
 object is checked at build time (:func:`assert_no_interpenetration`): no other non-floor point
