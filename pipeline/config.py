@@ -285,6 +285,10 @@ class ObjectsConfig(_Strict):
         0.3, gt=0, le=1, description="A removed (added) object more than this share of which is support (the "
         "lowest surface, within 5 cm, of its 0.5 m cell: the floor) is dropped: floor revealed where something "
         "stood, or a gap in the floor (on real-quick: false ones 0.31-0.99, true ones 0.06-0.17). Ours.")
+    drop_support: bool = Field(
+        True, description="Points of the floor (within 5 cm of the local floor height, z up) leave every "
+        "object: the floor an object stood on is not part of it, and a motion along the floor carries the "
+        "floor onto the floor. Ours.")
     side_min_share: float = Field(
         0.15, ge=0, le=1, description="A side with less than this share of the object's points counts as absent.")
 

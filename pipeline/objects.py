@@ -347,7 +347,10 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
     cands = _pair_one_sided(cands, ref_points, res_points, ref_colors, res_colors, config)
 
     tree_ref, tree_res = cKDTree(ref_points), cKDTree(res_points)
-    side_context: list = [None, None]   # normals and support per side, made when first needed
+    normals = (estimate_normals(ref_points), estimate_normals(res_points))
+    low = (support_mask(ref_points), support_mask(res_points))           # near each scan's floor
+    support = (low[0] & level(normals[0]), low[1] & level(normals[1]))    # each scan's floor itself
+    sides: list = [None, None]   # each scan's _SideContext, made when a one-sided object first needs it
     found = []   # [change, score, matrix, reference indices, rescan indices]
     queue = sorted(cands, key=lambda c: -(len(c[0]) + len(c[1])))
     while queue:
@@ -405,18 +408,21 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
                 change = "added"
             if change in ("removed", "added"):
                 side = 0 if change == "removed" else 1
-                if side_context[side] is None:
-                    side_context[side] = _SideContext(*((ref_points, ref_colors, tree_ref) if side == 0
-                                                       else (res_points, res_colors, tree_res)))
-                if not side_context[side].whole_change(ia if side == 0 else ib, (ref_changed, res_changed)[side],
-                                                       (tree_res, tree_ref)[side], config):
+                if sides[side] is None:
+                    sides[side] = _SideContext(*((ref_points, ref_colors, tree_ref) if side == 0
+                                                 else (res_points, res_colors, tree_res)), normals[side], low[side])
+                if not sides[side].whole_change(ia if side == 0 else ib, (tree_res, tree_ref)[side], config):
                     continue
             score = float(np.mean(absent))
         found.append([change, round(float(np.clip(score, 0, 1)), 4), matrix, ia, ib])
     if config.grow_moved:
-        found = _merge_and_grow(found, ref_points, res_points, tree_ref, tree_res, config)
+        found = _merge_and_grow(found, ref_points, res_points, tree_ref, tree_res, config, support)
     objects = []
     for change, score, matrix, ia, ib in found:
+        if config.drop_support:   # the floor an object stands on is not part of it
+            ia, ib = ia[~support[0][ia]], ib[~support[1][ib]]
+            if len(ia) + len(ib) < config.min_points:
+                continue
         side_a = ObjectSide(ref_points[ia], ref_colors[ia] if ref_colors is not None else None, ia) if len(ia) else None
         side_b = ObjectSide(res_points[ib], res_colors[ib] if res_colors is not None else None, ib) if len(ib) else None
         objects.append(ChangedObject(len(objects), change, score, matrix, side_a, side_b))
@@ -449,59 +455,92 @@ SUPPORT_CELL = 0.5     # m: the xy grid on which the local support (floor) heigh
 SUPPORT_BAND = 0.05    # m: points this close above the local support height are support
 
 
-def support_mask(points: np.ndarray) -> np.ndarray:
-    """(N,) bool: points of the local support surface (the floor; where the floor is hidden, what
-    covers it), z up: per ``SUPPORT_CELL`` xy cell, the points within ``SUPPORT_BAND`` above the
-    cell's 3rd-percentile height. Robust to a floor that varies by a few centimetres over a room."""
+SUPPORT_WINDOW = 5     # cells: a cell's floor is at most SUPPORT_RISE above the lowest cell this near
+SUPPORT_RISE = 0.1     # m
+
+
+def floor_height(points: np.ndarray) -> np.ndarray:
+    """(N,) the height (m, z up) of the floor under each point.
+
+    Per ``SUPPORT_CELL`` xy cell, the cell's 3rd-percentile height; where that lies more than
+    ``SUPPORT_RISE`` above the lowest cell within ``SUPPORT_WINDOW`` cells (a cell covered by a
+    sofa seat or a bed, whose floor is never seen), the floor there is that lowest height. Real
+    floors vary by a few centimetres over a room (some by 30 cm); a single lowest point does not
+    model them.
+    """
+    from scipy.ndimage import minimum_filter
     cell = np.floor(points[:, :2] / SUPPORT_CELL).astype(np.int64)
-    _, inv = np.unique(cell, axis=0, return_inverse=True)
-    inv = inv.ravel()
-    order = np.lexsort((points[:, 2], inv))
-    counts = np.bincount(inv)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    low = points[order[starts + (0.03 * (counts - 1)).astype(np.int64)], 2]
-    return points[:, 2] - low[inv] < SUPPORT_BAND
+    cell -= cell.min(axis=0)
+    shape = cell.max(axis=0) + 1
+    flat = cell[:, 0] * shape[1] + cell[:, 1]
+    order = np.lexsort((points[:, 2], flat))
+    uniq, starts, counts = np.unique(flat[order], return_index=True, return_counts=True)
+    grid = np.full(shape[0] * shape[1], np.inf)
+    grid[uniq] = points[order[starts + (0.03 * (counts - 1)).astype(np.int64)], 2]
+    grid = grid.reshape(shape)
+    lowest = minimum_filter(grid, size=SUPPORT_WINDOW, mode="constant", cval=np.inf)
+    floor = np.where(grid > lowest + SUPPORT_RISE, lowest, grid).ravel()
+    return floor[flat]
+
+
+def support_mask(points: np.ndarray) -> np.ndarray:
+    """(N,) bool: points near the floor (z up), within ``SUPPORT_BAND`` of :func:`floor_height`
+    (the floor, and the lowest few centimetres of what stands on it)."""
+    return np.abs(points[:, 2] - floor_height(points)) < SUPPORT_BAND
+
+
+def level(normals: np.ndarray) -> np.ndarray:
+    """(N,) bool: a level surface (normal within 45 degrees of the vertical) at each of the (N, 3)
+    normals: with :func:`support_mask`, the floor itself and not the sides of what stands on it."""
+    return np.abs(normals[:, 2]) > 0.7
+
+
+def estimate_normals(points: np.ndarray) -> np.ndarray:
+    """(N, 3) unit normals by PCA of each point's 16 nearest neighbours (Open3D), unoriented."""
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(16))
+    return np.asarray(pcd.normals)
 
 
 CONTINUATION_COLOUR = 0.1   # largest colour difference (per channel, [0, 1]) across a continuing surface
 
 
 class _SideContext:
-    """One scan's normals (PCA of 16 neighbours), support mask and spacing, for
-    :meth:`continuation`. points (N, 3) m, colors (N, 3) in [0, 1] or None, tree its cKDTree."""
+    """One scan for :meth:`whole_change`: points (N, 3) m, colors (N, 3) in [0, 1] or None, tree
+    its cKDTree, normals (N, 3) (:func:`estimate_normals`), support (N,) bool: near the floor
+    (:func:`support_mask`)."""
 
-    def __init__(self, points: np.ndarray, colors: np.ndarray | None, tree: cKDTree):
-        self.points, self.colors, self.tree = points, colors, tree
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(16))
-        self.normals = np.asarray(pcd.normals)
-        self.support = support_mask(points)
+    def __init__(self, points: np.ndarray, colors: np.ndarray | None, tree: cKDTree, normals: np.ndarray,
+                 support: np.ndarray):
+        self.points, self.colors, self.tree, self.normals, self.support = points, colors, tree, normals, support
+        self.present: np.ndarray | None = None   # points the other scan holds too, made when first needed
         sample = points[:: max(1, len(points) // 5000)]
         self.spacing = float(np.median(tree.query(sample, k=2)[0][:, 1]))
 
-    def whole_change(self, index: np.ndarray, changed: np.ndarray, other_tree: cKDTree,
-                     config: ObjectsConfig) -> bool:
+    def whole_change(self, index: np.ndarray, other_tree: cKDTree, config: ObjectsConfig) -> bool:
         """Is the one-sided object ``points[index]`` something gone (or new) as a whole, seen by the
         other scan? Not when the other scan does not cover its place (``observed_share``), when it
         is mostly support (``max_support_share``), or when it is a piece cut out of a surface that
-        goes on unchanged (``max_continuation``). changed (N,) bool; other_tree: the other scan's."""
+        goes on unchanged (``max_continuation``). other_tree: the other scan's cKDTree."""
         if config.observed_share > 0 and observed_share(self.points, self.tree, other_tree, index, config) < config.observed_share:
             return False   # the other scan does not cover the place: unobserved, not gone / new
         if self.support[index].mean() > config.max_support_share:
             return False   # mostly floor: floor revealed where something stood, or a gap in it
-        if config.max_continuation < 1 and self.continuation(index, changed) > config.max_continuation:
+        if config.max_continuation < 1 and self.continuation(index, other_tree, config) > config.max_continuation:
             return False   # a piece cut out of a surface that is still there: a gap, not a change
         return True
 
-    def continuation(self, index: np.ndarray, changed: np.ndarray) -> float:
-        """Share of a one-sided object's contact with this scan's unchanged points that is the
+    def continuation(self, index: np.ndarray, other_tree: cKDTree, config: ObjectsConfig) -> float:
+        """Share of a one-sided object's contact with what the other scan still holds that is the
         same surface going on (:func:`continuation_share`)."""
+        if self.present is None:
+            self.present = np.isfinite(other_tree.query(self.points, distance_upper_bound=config.absent_distance)[0])
         return continuation_share(self.points, self.normals, self.colors, self.tree, self.support,
-                                  changed, index, 2.5 * self.spacing, max(0.01, 0.5 * self.spacing))
+                                  self.present, index, 2.5 * self.spacing, max(0.01, 0.5 * self.spacing))
 
 
 def continuation_share(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | None, tree: cKDTree,
-                       support: np.ndarray, changed: np.ndarray, index: np.ndarray, contact: float,
+                       support: np.ndarray, present: np.ndarray, index: np.ndarray, contact: float,
                        offset: float) -> float:
     """How much of a one-sided object's edge is a cut through a surface that goes on unchanged.
 
@@ -511,16 +550,18 @@ def continuation_share(points: np.ndarray, normals: np.ndarray, colors: np.ndarr
     rest of the sofa along the whole cut, and there the surface simply goes on: same plane
     (offset along the normal under ``offset`` m), same orientation (normals within 37 degrees),
     same colour (every channel within ``CONTINUATION_COLOUR``). Of the object's points
-    ``points[index]`` that have an unchanged point within ``contact`` (m), the share that have one
-    on which their surface goes on (support points excluded) is returned; 0 when none touches.
-    points, normals (N, 3); colors (N, 3) or None; tree: cKDTree of points; support, changed (N,) bool.
+    ``points[index]`` that have a point within ``contact`` (m) that the other scan holds too
+    (``present``: what is still there; the part of a removed object that step 1 did not flag is
+    not), the share that have one on which their surface goes on (support points excluded) is
+    returned; 0 when none touches. points, normals (N, 3); colors (N, 3) or None; tree: cKDTree
+    of points; support, present (N,) bool.
     """
     mine = np.zeros(len(points), dtype=bool)
     mine[index] = True
     touching = going_on = 0
     for i, near in zip(index, tree.query_ball_point(points[index], contact)):
         near = np.asarray(near, dtype=np.int64)
-        near = near[~mine[near] & ~changed[near]]
+        near = near[~mine[near] & present[near]]
         if not len(near):
             continue
         touching += 1
@@ -535,7 +576,7 @@ def continuation_share(points: np.ndarray, normals: np.ndarray, colors: np.ndarr
 
 
 def _merge_and_grow(found: list, ref_points: np.ndarray, res_points: np.ndarray, tree_ref: cKDTree,
-                    tree_res: cKDTree, config: ObjectsConfig) -> list:
+                    tree_res: cKDTree, config: ObjectsConfig, support: tuple[np.ndarray, np.ndarray]) -> list:
     """Moved objects made whole: parts with one motion merged, then grown (:func:`_grow_moved`).
 
     After a small move an object's changed points are separate parts (the slab it left and
@@ -543,7 +584,8 @@ def _merge_and_grow(found: list, ref_points: np.ndarray, res_points: np.ndarray,
     motions agree (within 2 ``icp_distance`` on their points) and whose points lie within
     ``merge_distance`` of each other on either side are one object (the first one's motion); each
     moved object then grows over its extent. A point two objects claim stays with the first.
-    found : [change, score, matrix, reference indices, rescan indices] per object, largest first.
+    found : [change, score, matrix, reference indices, rescan indices] per object, largest first;
+    support : (N_S,), (N_R,) bool floor masks (growth never takes the floor).
     """
     d = config.icp_distance
     merged: list = []
@@ -563,7 +605,7 @@ def _merge_and_grow(found: list, ref_points: np.ndarray, res_points: np.ndarray,
         owner_b[obj[4][owner_b[obj[4]] < 0]] = k
     for k, obj in enumerate(merged):
         if obj[0] == "moved":
-            ia, ib = _grow_moved(obj[3], obj[4], obj[2], ref_points, res_points, tree_ref, tree_res, config)
+            ia, ib = _grow_moved(obj[3], obj[4], obj[2], ref_points, res_points, tree_ref, tree_res, config, support)
             ia, ib = ia[(owner_a[ia] < 0) | (owner_a[ia] == k)], ib[(owner_b[ib] < 0) | (owner_b[ib] == k)]
             if len(ia) >= 3 and len(ib) >= 3:   # the whole object pins its motion down better
                 sub_a = ref_points[ia][:: max(1, len(ia) // ICP_POINTS)]
@@ -600,7 +642,8 @@ def _crop(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, limit: int = 4 * I
 
 
 def _grow_moved(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, ref_points: np.ndarray, res_points: np.ndarray,
-                tree_ref: cKDTree, tree_res: cKDTree, config: ObjectsConfig) -> tuple[np.ndarray, np.ndarray]:
+                tree_ref: cKDTree, tree_res: cKDTree, config: ObjectsConfig,
+                support: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """A moved object's sides grown by the points of its extent that its motion explains.
 
     After a small motion most of an object lies where it lay before: those points are
@@ -608,15 +651,17 @@ def _grow_moved(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, ref_points: np.nd
     two slabs. Its extent in the reference frame is the bounding box of its reference side
     and its rescan side moved back by ``m^-1``; every reference point inside it (1 cm margin)
     that ``m`` carries within ``icp_distance`` of the rescan joins the reference side, and
-    likewise for the rescan side. ia, ib : indices into ref_points (N_S, 3) / res_points
-    (N_R, 3); m : 4x4 reference -> rescan. Returns the grown (ia, ib), sorted.
+    likewise for the rescan side; floor points (``support``, :func:`support_mask`) never join: a
+    motion along the floor carries the floor onto the floor. ia, ib : indices into ref_points
+    (N_S, 3) / res_points (N_R, 3); m : 4x4 reference -> rescan. Returns the grown (ia, ib), sorted.
     """
     d, margin = config.icp_distance, 0.01
     inv = np.linalg.inv(m)
     out = []
-    for own, other, pts, opts, t, back, tree_own, tree_other in (
-            (ia, ib, ref_points, res_points, m, inv, tree_ref, tree_res),
-            (ib, ia, res_points, ref_points, inv, m, tree_res, tree_ref)):
+    floors = support if support is not None else (np.zeros(len(ref_points), bool), np.zeros(len(res_points), bool))
+    for own, other, pts, opts, t, back, tree_own, tree_other, floor in (
+            (ia, ib, ref_points, res_points, m, inv, tree_ref, tree_res, floors[0]),
+            (ib, ia, res_points, ref_points, inv, m, tree_res, tree_ref, floors[1])):
         if not len(own) or not len(other):
             out.append(own)
             continue
@@ -634,6 +679,7 @@ def _grow_moved(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, ref_points: np.nd
         centre = frame.T @ centre_l
         near = np.asarray(tree_own.query_ball_point(centre, float(np.linalg.norm(half))), dtype=np.int64)
         inside = near[np.all(np.abs(pts[near] @ frame.T - centre_l) <= half, axis=1)]
+        inside = inside[~floor[inside]]
         ok = tree_other.query(transform_points(t, pts[inside]), distance_upper_bound=d)[0] < np.inf
         out.append(np.union1d(own, inside[ok]))
     return out[0], out[1]

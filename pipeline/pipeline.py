@@ -23,13 +23,13 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from .alignment import Alignment, UpEstimate, align_scans, unit_spacing, up_from_poses
+from .alignment import Alignment, UpEstimate, align_scans, rotation_onto, unit_spacing, up_from_poses
 from .config import PipelineConfig
 from .detection import detect_initial_changes, render_depths
 from .errors import InputError
 from .features import get_descriptor
 from .io import load_scan, load_transform, thin_points, transform_points
-from .objects import extract_objects
+from .objects import ChangedObject, extract_objects
 from .optimization import SideGraph, optimize
 from .registration import RigidTransform, dominant_transforms
 from .result import ChangeResult
@@ -71,6 +71,27 @@ class _Progress:
         if self.fn is not None:
             self.fn("done", 1.0)
         return self.timings
+
+
+UP_TURN_DEG = 1.0    # scans whose up is tilted more than this from +z are turned into a z-up frame
+
+
+def working_frame(up: UpEstimate, max_tilt_deg: float = UP_TURN_DEG) -> np.ndarray:
+    """4x4 rotation taking the estimated ``up`` onto +z, or the identity when up is within
+    ``max_tilt_deg`` of +z already (a z-up scan is left exactly as it is)."""
+    v = np.asarray(up.vector, dtype=float)
+    m = np.eye(4)
+    if np.degrees(np.arccos(np.clip(v[2] / np.linalg.norm(v), -1, 1))) > max_tilt_deg:
+        m[:3, :3] = rotation_onto(v, np.array([0.0, 0.0, 1.0]))
+    return m
+
+
+def object_in_frame(obj: ChangedObject, m: np.ndarray) -> ChangedObject:
+    """The object with its points and transform carried by the rigid 4x4 ``m`` (T -> m T m^-1)."""
+    def side(s):
+        return None if s is None else replace(s, points=transform_points(m, s.points))
+    t = None if obj.transform is None else m @ obj.transform @ np.linalg.inv(m)
+    return replace(obj, transform=t, reference=side(obj.reference), rescan=side(obj.rescan))
 
 
 def transform_scan(scan: Scan, m: np.ndarray) -> Scan:
@@ -205,17 +226,29 @@ class _Run:
         t1 = time.perf_counter()
         self.stage_time["alignment"] = t1 - ta
         prog.stage("views")
-        if poses is None:
+        cams = None
+        if poses is not None:
+            cams = poses if isinstance(poses, list) else load_poses(poses)
+            cams = [c.scaled(cfg.views.render_scale) for c in cams]
+        # up: the cameras' upright axis when poses are given, else the reference's floor
+        up = up_from_poses([c.camera_to_world for c in cams]) if cams else None
+        self.up: UpEstimate = up if up is not None else self.alignment.up_reference
+        # the stages after this one take z as up (generated views, the floor, furniture motions):
+        # scans captured with another axis up (+y: ARKit, many RGB-D sequences) or not levelled
+        # (a real ScanNet room's floor is 7.6 deg off its z) are turned into a z-up working frame,
+        # and every result is turned back into the reference's frame
+        self.to_work = working_frame(self.up)
+        if not np.array_equal(self.to_work, np.eye(4)):
+            self.ref, self.res = transform_scan(self.ref, self.to_work), transform_scan(self.res, self.to_work)
+            if cams:
+                cams = [replace(c, camera_to_world=self.to_work @ c.camera_to_world) for c in cams]
+        if cams is None:
             self.cameras = generate_views(self.ref.points, cfg.views)
             self.pose_source = "generated"
         else:
-            cams = poses if isinstance(poses, list) else load_poses(poses)
-            self.cameras = [c.scaled(cfg.views.render_scale) for c in cams]
+            self.cameras = cams
             self.pose_source = "given"
         self.stage_time["views"] = time.perf_counter() - t1
-        # up: the cameras' upright axis when poses are given, else the reference's floor
-        up = up_from_poses([c.camera_to_world for c in self.cameras]) if poses is not None else None
-        self.up: UpEstimate = up if up is not None else self.alignment.up_reference
         self._cache: dict = {}
         self._nested: list[float] = []
 
@@ -402,6 +435,13 @@ def run_methods(reference: str | Path | Scan, rescan: str | Path | Scan, methods
     # step 1's summary, when a method ran it (c2c alone renders nothing)
     initial = run.initial() if "detect" in run._cache else None
     ref, res = run.ref, run.res
+    back = np.linalg.inv(run.to_work)   # the working frame back to the reference's
+    turned = not np.array_equal(run.to_work, np.eye(4))
+    if turned:
+        ref, res = transform_scan(ref, back), transform_scan(res, back)
+        outputs = {m: ([object_in_frame(o, back) for o in objs],
+                       [replace(t, matrix=back @ t.matrix @ run.to_work) for t in trs], stats, used)
+                   for m, (objs, trs, stats, used) in outputs.items()}
     results = {}
     for m, (objects, transforms, match_stats, used) in outputs.items():
         timings = dict(base)
@@ -413,7 +453,7 @@ def run_methods(reference: str | Path | Scan, rescan: str | Path | Scan, methods
                   "rescan": {"kind": res.kind, "points": res.num_points},
                   "alignment": {**run.alignment.to_dict(), "matrix": np.round(run.rescan_to_reference, 6).tolist(),
                                 "given_transform": run.given_transform},
-                  "up": run.up.to_dict(),
+                  "up": {**run.up.to_dict(), "turned_to_z_up": turned},
                   "views": len(run.cameras), "poses": run.pose_source, **match_stats}
         if initial is not None:
             inputs.update({"coverage": round(initial.coverage, 4), "threshold_m": round(initial.threshold, 4),
@@ -426,8 +466,8 @@ def run_methods(reference: str | Path | Scan, rescan: str | Path | Scan, methods
                 inputs["descriptor"]["yaw_views"] = cfg.descriptor.dgcnn_yaw_views
         stages = {}
         if keep_stages and initial is not None:
-            stages = {"initial_reference": (initial.reference_points, None),
-                      "initial_rescan": (initial.rescan_points, None)}
+            stages = {"initial_reference": (transform_points(back, initial.reference_points), None),
+                      "initial_rescan": (transform_points(back, initial.rescan_points), None)}
             if "supervoxels" in run._cache:
                 sv_ref, sv_res = run.supervoxels()
                 inputs["supervoxels"] = {"reference": sv_ref.count, "rescan": sv_res.count}

@@ -194,13 +194,14 @@ def test_removed_and_added_boxes(moved_scene):
     objs = extract_objects(ref, None, ref_changed, floor, None, np.zeros(n_floor, bool), [])
     assert [o.change for o in objs] == ["removed"]
     assert objs[0].rescan is None and objs[0].transform is None
-    assert len(objs[0].reference.index) == ref_changed.sum()
+    # all of the box but the few edge points at floor level on a level surface (floor: drop_support)
+    assert len(objs[0].reference.index) >= 0.99 * ref_changed.sum()
     assert objs[0].score > 0.9                      # the rescan has nothing where it stood
     # added: the box is in the rescan only
     objs = extract_objects(floor, None, np.zeros(n_floor, bool), res, None, res_changed, [])
     assert [o.change for o in objs] == ["added"]
     assert objs[0].reference is None and objs[0].transform is None
-    assert len(objs[0].rescan.index) == res_changed.sum()
+    assert len(objs[0].rescan.index) >= 0.99 * res_changed.sum()
 
 
 def test_flat_patch_is_dropped():

@@ -112,7 +112,7 @@ def _one_sided(objects) -> list:
     return [o for o in objects if o.change in ("removed", "added")]
 
 
-OFF = dict(observed_share=0.0, max_continuation=1.0, max_support_share=1.0)   # the three checks off
+OFF = dict(observed_share=0.0, max_continuation=1.0, max_support_share=1.0, drop_support=False)   # the checks off
 
 
 def _extract(ref, ref_col, res, res_col, **config):
@@ -173,3 +173,54 @@ def test_support_mask_is_the_real_floor(crop):
     assert sup[nyu == 2].mean() > 0.9
     furniture = ~np.isin(nyu, (0, 1, 2, 22))
     assert sup[furniture].mean() < 0.15
+
+
+def test_a_y_up_capture_gives_the_z_up_result(crop):
+    # the same real pair (a table removed) given z up and given +y up (as ARKit and many RGB-D
+    # sequences write it): up is estimated, the run works z up and its objects come back in the
+    # input's frame; without the turn, views and the floor model assume z and the run differs
+    from pipeline import detect_changes
+    pts, col, ins, nyu = crop
+    gone = ins == np.bincount(ins[nyu == TABLE]).argmax()
+    res, res_col = _rescan(pts[~gone], col[~gone])
+    y_up = np.eye(4)
+    y_up[:3, :3] = [[1, 0, 0], [0, 0, 1], [0, -1, 0]]          # z -> y
+    runs = {}
+    for name, m in (("z", np.eye(4)), ("y", y_up)):
+        runs[name] = detect_changes(_scan(transform_points(m, pts), col), _scan(transform_points(m, res), res_col))
+    z, y = runs["z"], runs["y"]
+    assert y.inputs["up"]["axis"] == "+y" and y.inputs["up"]["turned_to_z_up"]
+    assert not z.inputs["up"]["turned_to_z_up"]
+    assert [o.change for o in y.objects] == [o.change for o in z.objects] and "removed" in [o.change for o in z.objects]
+    back = np.linalg.inv(y_up)
+    for a, b in zip(z.objects, y.objects):
+        pa, pb = a.reference.points, transform_points(back, b.reference.points)
+        assert np.linalg.norm(pa.mean(0) - pb.mean(0)) < 0.05
+        assert abs(len(pa) - len(pb)) <= 0.1 * len(pa)
+
+
+def test_step4_a_slid_real_table_takes_no_floor(crop):
+    # a table slid 0.3 m along its length; where it stood the rescan shows floor, next to where
+    # it now stands. The whole method: without drop_support the moved object takes floor
+    # points (a slide carries floor onto floor), with it a third as many
+    from pipeline.semireal import floor_fill
+    pts, col, ins, nyu = crop
+    table = ins == np.bincount(ins[nyu == TABLE]).argmax()
+    floor_z = float(np.median(pts[nyu == 2, 2]))
+    motion = np.eye(4)
+    motion[:3, 3] = [0.0, 0.3, 0.0]
+    fill = floor_fill(pts[table, :2], floor_z, point_spacing(pts))
+    after = np.concatenate([pts[~table], transform_points(motion, pts[table]), fill])
+    after_col = np.concatenate([col[~table], col[table], np.tile(col[nyu == 2].mean(0), (len(fill), 1))])
+    res, res_col = _rescan(after, after_col)
+    res_floor = np.abs(res[:, 2] - floor_z) < 0.03
+
+    def floor_points(**config):
+        from pipeline import detect_changes
+        out = detect_changes(_scan(pts, col), _scan(res, res_col), config={"objects": config})
+        moved = [o for o in out.objects if o.change == "moved"]
+        assert moved, [o.change for o in out.objects]
+        return (nyu[moved[0].reference.index] == 2).sum() + res_floor[moved[0].rescan.index].sum()
+    without = floor_points(drop_support=False)     # 45 floor points here
+    assert without > 30
+    assert floor_points() < 0.4 * without           # 15: the rest next to the legs, not level
