@@ -91,6 +91,21 @@ def test_step1_still_finds_a_removed_real_table(crop):
     assert elsewhere < 0.01
 
 
+def test_step1_specks_of_an_unchanged_real_room_are_dropped(crop):
+    # the flagged points of an unchanged real room are specks of 1-3 points scattered over the
+    # room (105 clusters, 179 points on this crop without the filter), each widening step 2's
+    # matching region; clusters of fewer than 10 points are dropped
+    from pipeline.objects import voxel_components
+    pts, col, _, _ = crop
+    ref, res = _scan(pts, col), _scan(*_rescan(pts, col, seed=1))
+    cams = _views(pts)
+    raw = detect_initial_changes(ref, res, cams, DetectionConfig(min_cluster_points=1))
+    assert raw.reference_changed.sum() > 50
+    assert len(np.unique(voxel_components(raw.reference_points, 0.1))) > 30
+    kept = detect_initial_changes(ref, res, cams, DetectionConfig())
+    assert kept.reference_changed.sum() + kept.rescan_changed.sum() < 10
+
+
 def test_drop_specks_keeps_clusters_and_drops_specks():
     rng = np.random.default_rng(1)
     blob = rng.uniform(0, 0.3, size=(200, 3))
