@@ -576,12 +576,16 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
         return Alignment(eye, "off", "off", fit, rmse, ov_eye, _confidence(ov_eye, cfg), up_ref,
                          seconds=time.perf_counter() - t0)
 
-    m_icp, _, _ = robust_icp(src, ref, eye, cfg)
-    ov_icp = overlap(m_icp)
+    # the coarse ICP run first; its fine run only where the pose will be kept or refined anyway
+    m_icp, _, _ = robust_icp(src, ref, eye, cfg, scales=(1.0,))
     centre = res_xyz.mean(axis=0)
     shift = float(np.linalg.norm(transform_rigid(m_icp, centre[None])[0] - centre))
     small = shift <= cfg.agree_motion and rotation_angle_deg(m_icp) <= cfg.agree_rotation_deg
-    agree = small and ov_icp >= cfg.agree_overlap
+    agree = small and overlap(m_icp) >= cfg.agree_overlap
+    fine = agree or cfg.mode == "refine"
+    if fine:
+        m_icp, _, _ = robust_icp(src, ref, m_icp, cfg, scales=(0.5,))
+    ov_icp = overlap(m_icp)
     candidates = [("icp", m_icp, ov_icp)]
     margin = 1.0
     up_res = None
@@ -602,16 +606,17 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
             m, _, _ = robust_icp(screen, ref, fpfh_ransac(ref, res, cfg), cfg, scales=(1.0,))
             candidates.append(("fpfh-ransac+icp", m, overlap(m)))
         candidates.sort(key=lambda c: -c[2])
-        if candidates[0][0] != "icp":    # the winner refined like the current pose was
+        if candidates[0][0] != "icp" or not fine:    # the winner refined like an agreeing pose is
             name, m0, _ = candidates[0]
-            m, _, _ = robust_icp(src, ref, m0, cfg)
+            m, _, _ = robust_icp(src, ref, m0, cfg, scales=(1.0, 0.5) if name != "icp" else (0.5,))
             candidates[0] = (name, m, overlap(m))
         candidates.sort(key=lambda c: -c[2])
         # the current pose wins when it is as good (symmetric rooms)
         if small and ov_icp >= candidates[0][2] - cfg.prefer_margin:
             candidates.sort(key=lambda c: c[0] != "icp")
         best = candidates[0]
-        other = [c for c in candidates[1:] if not _same_pose(c[1], best[1], res_xyz)]
+        # the runner-up among the other poses (a coarse copy of the winner is no other pose)
+        other = [c for c in candidates[1:] if not _same_pose(c[1], best[1], res_xyz, tol=0.3)]
         if other:
             margin = float(np.clip((1.0 - other[0][2] / max(best[2], 1e-9)) / 0.25, 0.0, 1.0))
     name, m, ov = candidates[0]
