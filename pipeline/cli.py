@@ -78,6 +78,30 @@ def print_objects(result: dict, file=sys.stdout) -> None:
         print(f"{o['id']:>3}  {o['change']:<8} {o['score']:>5.2f}  {n:>17}  {c:<22} {motion}", file=file)
 
 
+def _progress_printer(quiet: bool, stream=None):
+    """(progress(stage, fraction), close()) for ``detect``: a progress bar on a terminal; otherwise
+    (a log file, a pipe) one plain line per stage as it starts, e.g. ``render 10%``."""
+    stream = stream or sys.stderr
+    if quiet:
+        return None, lambda: None
+    if stream.isatty():
+        from tqdm import tqdm
+        bar = tqdm(total=1000, bar_format="{desc:<14} {percentage:3.0f}%|{bar}| {elapsed}", file=stream)
+
+        def progress(stage: str, fraction: float) -> None:
+            bar.set_description_str(stage)
+            bar.n = int(fraction * 1000)
+            bar.refresh()
+        return progress, bar.close
+    last = [None]
+
+    def progress(stage: str, fraction: float) -> None:
+        if stage != last[0]:
+            last[0] = stage
+            print(f"{stage} {fraction * 100:.0f}%", file=stream, flush=True)
+    return progress, lambda: None
+
+
 def _cmd_detect(args) -> int:
     overrides = {}
     if args.descriptor:
@@ -87,23 +111,14 @@ def _cmd_detect(args) -> int:
     if args.align:
         overrides["alignment.mode"] = args.align
     cfg = _load_config(args.config, overrides)
-    from tqdm import tqdm
-
     from .pipeline import detect_changes
-    bar = tqdm(total=1000, disable=args.quiet, bar_format="{desc:<14} {percentage:3.0f}%|{bar}| {elapsed}",
-               file=sys.stderr)
-
-    def progress(stage: str, fraction: float) -> None:
-        bar.set_description_str(stage)
-        bar.n = int(fraction * 1000)
-        bar.refresh()
-
+    progress, close = _progress_printer(args.quiet)
     try:
         result = detect_changes(args.reference, args.rescan, poses=args.poses, config=cfg, progress=progress,
                                 rescan_to_reference=args.rescan_to_reference, keep_stages=args.debug,
                                 method=args.method, gt_transforms=args.gt_transforms)
     finally:
-        bar.close()
+        close()
     out = result.write(args.out, debug=args.debug)
     if not args.quiet:
         print_objects(result.to_dict())

@@ -252,8 +252,12 @@ class _Run:
         self._cache: dict = {}
         self._nested: list[float] = []
 
-    def _once(self, name, fn):
+    def _once(self, name, fn, needs=()):
+        """``fn()`` once per run, cached under ``name``. ``needs``: the stages ``fn`` uses, computed
+        first, so that progress names the stages in the order they run."""
         if name not in self._cache:
+            for need in needs:
+                need()
             self.prog.stage(name.split(":")[0])
             self._nested.append(0.0)
             t0 = time.perf_counter()
@@ -352,14 +356,14 @@ class _Run:
                 else:
                     sides.append(Described(pts[keep], np.stack(descs), turns))
             return sides
-        return self._once("descriptors", run)
+        return self._once("descriptors", run, needs=[self.initial])
 
     def registration(self):
         def run():
             sides = self.descriptors()
             return dominant_transforms(sides[0].points, sides[0].descriptors, sides[1].points, sides[1].descriptors,
                                        self.cfg.registration, views_b=sides[1].views)
-        return self._once("registration", run)
+        return self._once("registration", run, needs=[self.descriptors])
 
     def optimized(self, transforms: list[RigidTransform], key: str):
         def run():
@@ -369,7 +373,7 @@ class _Run:
             g_res = SideGraph(res.points, sv_res.labels, sv_res.edges, initial.rescan_changed, cKDTree(ref.points))
             lab_ref, lab_res = optimize(g_ref, g_res, [t.matrix for t in transforms], self.cfg.optimization)
             return lab_ref.changed[sv_ref.labels], lab_res.changed[sv_res.labels]
-        return self._once(key, run)
+        return self._once(key, run, needs=[self.supervoxels, self.initial])
 
     def objects(self, changed: tuple[np.ndarray, np.ndarray], mats: list[np.ndarray], key: str):
         ref, res = self.ref, self.res

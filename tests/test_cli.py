@@ -120,8 +120,16 @@ def test_unchanged_pair_runs_and_finds_nothing(files, tmp_path):
     res = json.loads((tmp_path / "out" / "result.json").read_text())
     assert res["objects"] == []
     assert res["inputs"]["poses"] == "generated" and res["inputs"]["views"] > 0
-    assert "render" in p.stderr and "%" in p.stderr   # the progress bar shows the stages
     assert (tmp_path / "out" / "changes.ply").is_file()
+    # without a terminal: one plain line per stage as it starts, in the order the stages run
+    assert "\r" not in p.stderr
+    lines = p.stderr.splitlines()
+    assert all(ln.endswith("%") and len(ln.split()) == 2 for ln in lines), lines
+    stages = [ln.split()[0] for ln in lines]
+    assert stages == ["load", "alignment", "views", "render", "detect", "descriptors", "registration",
+                      "supervoxels", "optimization", "objects", "done"], stages
+    percent = [int(ln.split()[1][:-1]) for ln in lines]
+    assert percent == sorted(percent) and percent[-1] == 100
 
 
 def test_bench_with_dgcnn_and_no_weights_fails_once_before_any_pair(tmp_path):

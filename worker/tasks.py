@@ -123,6 +123,7 @@ class ProgressReporter:
         if self.stage is not None:
             self.timings[self.stage] = round(self.timings.get(self.stage, 0.0) + time.perf_counter() - self.stage_t0, 3)
             self.stage = None
+        self.timings.pop("done", None)   # the pipeline's last call, not a stage
         return self.timings
 
 
@@ -191,7 +192,8 @@ def _attempt(settings, db: str, storage: Storage, job_id: str, job, beat: Heartb
                                 progress=reporter, rescan_to_reference=files.get("rescan_to_reference"))
         result.write(tmp)
         os.replace(tmp, storage.result_dir(job_id))
-        summary = summarize(result.to_dict())
+        result_dict = result.to_dict()
+        summary = summarize(result_dict)
         status = SUCCEEDED
     except Superseded:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -214,6 +216,8 @@ def _attempt(settings, db: str, storage: Storage, job_id: str, job, beat: Heartb
         shutil.rmtree(tmp, ignore_errors=True)
     timings = reporter.close()
     timings["total"] = round(time.perf_counter() - t0, 3)
+    if status == SUCCEEDED:   # the pipeline's own per-stage times, as in the job's result.json
+        timings = dict(result_dict["timings_s"])
     if not jobstore.finish(db, job_id, status, error=error, summary=summary, timings=timings, attempt=job.attempts):
         log.warning("the job was moved on meanwhile; this attempt's outcome (%s) is dropped", status)
         return "superseded"

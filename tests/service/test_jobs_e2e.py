@@ -62,6 +62,7 @@ def check_whole_path(client, pair, cli_result: Path):
     expected = json.loads((cli_result / "result.json").read_text())
     result = client.get(f"/v1/jobs/{jid}/result")
     assert result.status_code == 200 and result.headers["content-type"].startswith("application/json")
+    assert job["timings_s"] == result.json()["timings_s"] and "done" not in job["timings_s"]   # the same run's
     assert comparable(result.json()) == comparable(expected)
     s = job["summary"]
     assert s["objects"] == len(expected["objects"]) >= 1
