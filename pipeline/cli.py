@@ -102,7 +102,26 @@ def _progress_printer(quiet: bool, stream=None):
     return progress, lambda: None
 
 
+def _check_out(out: str) -> None:
+    """``detect --out``: fail before any work when the folder cannot take a result. A folder that
+    holds an earlier result (result.json) is reused, one with other files in it is refused."""
+    p = Path(out)
+    if p.exists() and not p.is_dir():
+        raise InputError(f"--out: {p} exists and is not a folder", "bad_out")
+    parent = p
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise InputError(f"--out: {parent} is not a folder", "bad_out")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(f"--out: cannot write in {parent}", "bad_out")
+    if p.is_dir() and not (p / "result.json").is_file() and any(p.iterdir()):
+        raise InputError(f"--out: {p} is not empty and holds no earlier result (result.json): "
+                         "give a new or empty folder", "bad_out")
+
+
 def _cmd_detect(args) -> int:
+    _check_out(args.out)
     overrides = {}
     if args.descriptor:
         overrides["descriptor.name"] = args.descriptor

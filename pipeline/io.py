@@ -51,6 +51,7 @@ def load_scan(path: str | Path, config: InputConfig | None = None, role: str = "
         raise InputError(f"{role}: unknown format {suffix or '(no suffix)'!r} of {path.name} "
                          f"(expected one of {', '.join(sorted(MESH_SUFFIXES | CLOUD_SUFFIXES))})",
                          "unknown_format")
+    _check_content(path, suffix, role)
     try:
         if suffix == ".ply":
             vertices, colors, triangles = _read_ply(path)
@@ -160,6 +161,32 @@ def point_spacing(points: np.ndarray) -> float:
     local density (see :func:`pipeline.supervoxels.estimate_spacing`)."""
     from .supervoxels import estimate_spacing
     return float(estimate_spacing(points))
+
+
+# what a file that is no scan often is, by its first bytes
+SIGNATURES = {b"\x89PNG": "a PNG image", b"\xff\xd8\xff": "a JPEG image", b"GIF8": "a GIF image",
+              b"%PDF": "a PDF document", b"PK\x03\x04": "a zip archive", b"\x1f\x8b": "a gzip file",
+              b"\x93NUMPY": "a NumPy .npy array", b"glTF": "a binary glTF (.glb)", b"ply": "a PLY file"}
+EXPECTED_START = {".ply": b"ply", ".npy": b"\x93NUMPY", ".glb": b"glTF"}
+
+
+def _check_content(path: Path, suffix: str, role: str) -> None:
+    """An :class:`InputError` naming the file when its first bytes say it is not what its suffix
+    claims (a PNG renamed .ply), before any reader sees it."""
+    with open(path, "rb") as f:
+        head = f.read(16)
+    found = next((what for sig, what in SIGNATURES.items() if head.startswith(sig)), None)
+    want = EXPECTED_START.get(suffix)
+    if want is not None and head.startswith(want):
+        return
+    if want is None and (found is None or found == "a PLY file"):
+        return   # text formats (OBJ, OFF, PCD, XYZ/TXT, glTF) are left to their readers
+    if not head:
+        raise InputError(f"{role}: {path.name} is empty (0 bytes)", "empty_geometry")
+    what = found or f"not a {suffix[1:].upper()} file (it does not start with {want.decode('latin-1')!r})"
+    if found:
+        what = f"{found}, not a {suffix} scan"
+    raise InputError(f"{role}: {path.name} is {what}", "unreadable_file")
 
 
 def _colors_from_fields(data, names) -> np.ndarray | None:

@@ -431,6 +431,8 @@ def run_methods(reference: str | Path | Scan, rescan: str | Path | Scan, methods
     if "gt-transforms" in methods:   # bad or missing ground truth fails before any work
         gt_transforms = load_gt_transforms(gt_transforms)
     cfg = _as_config(config)
+    if cfg.descriptor.name != "fpfh" and {"ours", "ransac-inliers"} & set(methods):
+        get_descriptor(cfg.descriptor)   # missing or unreadable weights fail before any work
     prog = _Progress(progress)
     run = _Run(reference, rescan, poses, cfg, prog, rescan_to_reference)
     base = {k: run.stage_time[k] for k in ("load", "alignment", "views")}

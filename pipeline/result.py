@@ -85,8 +85,12 @@ class ChangeResult:
         return out
 
     def write(self, out_dir: str | os.PathLike, debug: bool = False) -> Path:
-        """Write the result folder (atomic per file); returns its path."""
+        """Write the result folder (atomic per file); returns its path. An earlier result in the
+        folder is replaced: its point files under ``objects/`` and ``stages/`` are removed first."""
         out = Path(out_dir)
+        for sub in ("objects", "stages"):
+            for old in (out / sub).glob("*.ply"):
+                old.unlink()
         (out / "objects").mkdir(parents=True, exist_ok=True)
         for o in self.objects:
             for side in ("reference", "rescan"):

@@ -16,7 +16,7 @@ OCM = [sys.executable, "-m", "pipeline.cli"]
 
 
 def run(*args, cwd=None) -> subprocess.CompletedProcess:
-    env = {k: v for k, v in os.environ.items() if k != "OCM_TRACEBACK"}
+    env = {k: v for k, v in os.environ.items() if k not in ("OCM_TRACEBACK", "OCM_DGCNN_WEIGHTS")}
     return subprocess.run([*OCM, *map(str, args)], capture_output=True, text=True, cwd=cwd, env=env, timeout=300)
 
 
@@ -47,6 +47,11 @@ def files(tmp_path_factory):
     np.save(d / "nan.npy", nan)
     np.save(d / "huge.npy", np.random.default_rng(0).random((500, 3)) * 2000.0)
     (d / "scan.abc").write_text("1 2 3\n")
+    (d / "photo.ply").write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(200))   # a PNG renamed .ply
+    (d / "notes.ply").write_text("some notes, not a scan\n")
+    (d / "out_is_a_file").write_text("x")
+    (d / "busy").mkdir()
+    (d / "busy" / "notes.txt").write_text("not a result")
     look_away = np.eye(4)
     look_away[:3, 3] = [0.5, 0.5, -5.0]
     look_away[:3, :3] = np.diag([1.0, -1.0, -1.0])  # looks along -z, away from the box above it
@@ -79,7 +84,26 @@ CASES = [
     ("non-finite pose", ["box.ply", "box.ply", "--poses", "inf.json"], "non-finite"),
     ("unknown config key", ["box.ply", "box.ply", "--config", "unknown_key.json"], "no_such_key"),
     ("missing poses file", ["box.ply", "box.ply", "--poses", "nope.json"], "file not found"),
+    ("png renamed ply", ["photo.ply", "box.ply"], "photo.ply is a PNG image, not a .ply scan"),
+    ("text renamed ply", ["box.ply", "notes.ply"], "notes.ply is not a PLY file"),
 ]
+
+
+# refused before any work: no stage line on stderr (the progress is on), one line only
+EARLY = [
+    ("out is a file", ["box.ply", "box.ply", "--out", "out_is_a_file"], "out_is_a_file exists and is not a folder"),
+    ("out under a file", ["box.ply", "box.ply", "--out", "out_is_a_file/sub"], "is not a folder"),
+    ("out holds other files", ["box.ply", "box.ply", "--out", "busy"], "busy is not empty and holds no earlier result"),
+    ("dgcnn without weights", ["box.ply", "box.ply", "--descriptor", "dgcnn", "--out", "o"], "OCM_DGCNN_WEIGHTS"),
+]
+
+
+@pytest.mark.parametrize("name,args,needle", EARLY, ids=[c[0] for c in EARLY])
+def test_refused_before_any_work(files, name, args, needle):
+    p = run("detect", *args, cwd=files)
+    assert p.returncode == 2, (p.returncode, p.stderr)
+    assert p.stderr.count("\n") == 1 and needle in p.stderr, p.stderr   # no "load 0%": nothing ran
+    assert not (files / "o").exists()
 
 
 @pytest.mark.parametrize("name,args,needle", CASES, ids=[c[0] for c in CASES])
@@ -130,6 +154,12 @@ def test_unchanged_pair_runs_and_finds_nothing(files, tmp_path):
                       "supervoxels", "optimization", "objects", "done"], stages
     percent = [int(ln.split()[1][:-1]) for ln in lines]
     assert percent == sorted(percent) and percent[-1] == 100
+    # the folder reused: an earlier result's object files do not survive the new one
+    stale = tmp_path / "out" / "objects" / "7_rescan.ply"
+    stale.write_bytes(b"ply\n")
+    p = run("detect", "box.ply", "box.ply", "--out", tmp_path / "out", "--quiet", cwd=files)
+    assert p.returncode == 0, p.stderr
+    assert not stale.exists() and (tmp_path / "out" / "result.json").is_file()
 
 
 def test_bench_with_dgcnn_and_no_weights_fails_once_before_any_pair(tmp_path):
