@@ -244,7 +244,8 @@ def _detect_synthetic(case, off: np.ndarray, res_off: np.ndarray, log) -> dict:
     truth = load_objects(folder / "ground_truth")
     ref = load_scan(folder / "reference.ply")
     res = load_scan(folder / "rescan.ply")
-    variants = {"pre-aligned": (res, "auto", None), "offset+auto": (transform_scan(res, np.linalg.inv(off)), "auto", None),
+    away = transform_scan(res, np.linalg.inv(off))
+    variants = {"pre-aligned": (res, "auto", None), "offset+auto": (away, "auto", None),
                 "residual+exact": (transform_scan(res, np.linalg.inv(res_off)), "off", res_off),
                 "residual+refine": (transform_scan(res, np.linalg.inv(res_off)), "refine", None),
                 "residual+off": (transform_scan(res, np.linalg.inv(res_off)), "off", None)}
@@ -271,8 +272,9 @@ def summary(trials: dict) -> list[dict]:
             continue
         ok = [t for t in ts if t.get("ok")]
         secs = [t["seconds"] for t in ts]
-        row = {"group": group, "trials": len(ts), "success": len(ok) / len(ts), "refused": sum("error" in t for t in ts),
-               "median_s": float(np.median(secs)), "max_s": float(np.max(secs))}
+        row = {"group": group, "trials": len(ts), "success": len(ok) / len(ts),
+               "refused": sum("error" in t for t in ts), "median_s": float(np.median(secs)),
+               "max_s": float(np.max(secs))}
         errs = [t for t in ts if "t_err" in t]
         if errs:
             row["median_t_err_m"] = float(np.median([t["t_err"] for t in errs]))

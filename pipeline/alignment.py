@@ -17,22 +17,23 @@ their static majority:
     point-to-plane cost (residuals capped at ``tight_distance``) of the current pose, is not
     applied: scans that already agree within noise keep the identity exactly.
 ``auto`` (default)
-    the refinement from the current pose; when it converges with at least
-    ``agree_overlap`` overlap and a small correction the scans already agree and that is
-    kept (cheap: two ICP runs on 5 cm voxels). Otherwise a global search the changes cannot
-    fool: both scans are levelled by their up directions (:func:`estimate_up`), yaw
-    hypotheses come from the dominant wall directions of each (a room's walls give its yaw
-    modulo 90 degrees), the translation of each hypothesis from the peak of the 3D
-    cross-correlation of the two occupancy grids (FFT); the best hypotheses, and Open3D's
-    FPFH + RANSAC when they are poor, are refined by the robust ICP and the one with the
-    largest overlap wins (the current pose wins ties).
+    the coarse ICP from the current pose; when it reaches ``agree_overlap`` with a
+    correction of at most ``agree_motion`` / ``agree_rotation_deg`` at the rescan's centroid,
+    the scans already agree: the fine ICP runs and its pose is kept as in ``refine`` (cheap:
+    two ICP runs on 5 cm voxels). Otherwise a global search the changes cannot fool: both
+    scans are levelled by their up directions (:func:`estimate_up`), yaw hypotheses come from
+    the dominant wall directions of each (a room's walls give its yaw modulo 90 degrees), the
+    translation of each hypothesis from the peak of the 3D cross-correlation of the two
+    occupancy grids (FFT); the best distinct hypotheses (and Open3D's FPFH + RANSAC when they
+    are poor) are screened by one coarse ICP each, the one with the largest overlap wins (the
+    current pose wins within ``prefer_margin``) and is refined.
 
 Overlap is the share of one scan's voxel points on surfaces that are not horizontal (walls,
 furniture sides: a floor overlaps under any slide along it) with a point of the other within
 ``overlap_distance``, the larger of the two shares (a partial rescan lies wholly inside its
-reference); :func:`overlap_share`. Too little overlap to trust raises :class:`InputError` ``alignment_failed``;
-extents and spacings that differ by a factor near 10, 100 or 1000 raise ``units_mismatch``
-(:func:`check_units`).
+reference); :func:`overlap_share`. Too little overlap to trust raises :class:`InputError`
+``alignment_failed``; extents and spacings that differ by a factor near 10, 100 or 1000 raise
+``units_mismatch`` (:func:`check_units`).
 
 All lengths are metres, angles degrees; point arrays are (N, 3) float64; matrices (4, 4)
 act on column vectors (``p' = M[:3, :3] p + M[:3, 3]``).
@@ -60,9 +61,10 @@ class Alignment:
     matrix : (4, 4) rescan -> reference, the one applied (identity when nothing moved).
     mode : the configured mode; method : what produced ``matrix`` ("identity", "icp",
         "structure+icp", "fpfh-ransac+icp", "off").
-    fitness : share of the rescan's voxel points with a reference point within the fine ICP
-        distance after alignment (Open3D's fitness); inlier_rmse_m : RMS point-to-point
-        distance of those correspondences (m).
+    fitness : share of the ICP's rescan points (a subsample of its voxel points) with a
+        reference point within the fine ICP distance (half ``icp_distance``) after alignment
+        (Open3D's fitness); inlier_rmse_m : RMS point-to-point distance of those
+        correspondences (m).
     overlap : see the module docstring; confidence : in [0, 1], how far the overlap is above
         ``min_overlap`` towards ``agree_overlap`` (1 at or above it), times the margin over the
         second-best global hypothesis when one ran (1 - its overlap / the best's, scaled so
