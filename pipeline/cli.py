@@ -24,6 +24,25 @@ from .errors import InputError
 
 SERVICE_COMMANDS = ("serve", "worker", "keys", "db")
 
+EXIT_CODES = "exit codes: 0 done, 2 bad input (one line on stderr naming the problem), 1 internal error"
+DETECT_EPILOG = f"""\
+units: metres (coordinates, transforms, the scene at most 1 km across); z up for generated viewpoints
+scans: triangle meshes (PLY, OBJ, GLB/glTF, OFF) or point clouds (PLY without faces, PCD,
+       XYZ/TXT with 3 or 6 columns, NPY of shape N x 3 or N x 6); colour used where present
+poses: JSON {{"intrinsics": {{...}}, "convention": "opencv"|"opengl", "frames": [{{"camera_to_world": 4x4}}]}}
+       (row-major camera-to-world) or a 3RScan scene folder
+progress: on a terminal a progress bar, otherwise one line per stage ("render 10%"), on stderr
+{EXIT_CODES}
+"""
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        return version("objects-can-move")
+    except PackageNotFoundError:   # run from a source tree that was never installed
+        return "unknown (not installed)"
+
 
 def _fail(msg: str, code: int = 2) -> int:
     print(f"ocm: error: {msg}", file=sys.stderr)
@@ -292,16 +311,27 @@ def _cmd_eval_3rscan(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ocm", description="3D change detection: which objects moved, "
-                                "were added or removed between two scans (Objects Can Move, ECCV 2022).")
+                                "were added or removed between two scans (Objects Can Move, ECCV 2022).",
+                                epilog=EXIT_CODES)
+    p.add_argument("--version", action="version", version=f"ocm {_version()}")
     sub = p.add_subparsers(dest="command", required=True)
-    d = sub.add_parser("detect", help="detect changed objects between two scans")
-    d.add_argument("reference", help="reference scan (mesh or point cloud)")
-    d.add_argument("rescan", help="rescan (mesh or point cloud)")
-    d.add_argument("--poses", help="poses JSON or 3RScan scene folder (default: generated views)")
-    d.add_argument("--rescan-to-reference", help="4x4 rescan-to-reference transform (JSON or text)")
+    d = sub.add_parser("detect", help="detect changed objects between two scans",
+                       formatter_class=argparse.RawDescriptionHelpFormatter,
+                       description="Detect the objects that moved, were added, removed or changed between a "
+                       "reference scan and a rescan of one scene, and write them to the --out folder "
+                       "(result.json, objects/, changes.ply; see the README).",
+                       epilog=DETECT_EPILOG)
+    d.add_argument("reference", help="reference scan, metres (mesh or point cloud; formats below)")
+    d.add_argument("rescan", help="rescan of the same scene, metres (mesh or point cloud)")
+    d.add_argument("--poses", help="camera poses: a poses JSON or a 3RScan scene folder (default: viewpoints "
+                   "generated over the scene)")
+    d.add_argument("--rescan-to-reference", help="4x4 rescan-to-reference transform, row-major, translation in "
+                   "metres (JSON or 16 numbers of text), applied to the rescan first (default: none)")
     d.add_argument("--config", help="JSON configuration (see `ocm config`)")
-    d.add_argument("--descriptor", choices=["fpfh", "dgcnn"], help="override descriptor.name")
-    d.add_argument("--optimizer", choices=["graphcut", "cutpursuit"], help="override optimization.method")
+    d.add_argument("--descriptor", choices=["fpfh", "dgcnn"], help="override descriptor.name (default fpfh); "
+                   "dgcnn reads its weights from descriptor.dgcnn_weights or OCM_DGCNN_WEIGHTS")
+    d.add_argument("--optimizer", choices=["graphcut", "cutpursuit"],
+                   help="override optimization.method (default graphcut)")
     d.add_argument("--align", choices=["auto", "refine", "off"],
                    help="override alignment.mode: auto (default; keep the pose when the scans agree, else a "
                    "global search, then robust refinement), refine (only the refinement), off")
@@ -309,17 +339,20 @@ def build_parser() -> argparse.ArgumentParser:
                    choices=["ours", "palazzolo", "taneja", "c2c", "ransac-inliers", "gt-transforms"],
                    help="ours (default) or a baseline of the paper (see pipeline/baselines.py)")
     d.add_argument("--gt-transforms", help="for --method gt-transforms: the ground-truth result.json")
-    d.add_argument("--out", required=True, help="result folder")
+    d.add_argument("--out", required=True, help="result folder: new, empty, or holding an earlier result "
+                   "(which is replaced)")
     d.add_argument("--debug", action="store_true", help="also write every stage's results under OUT/stages/")
-    d.add_argument("--quiet", action="store_true", help="no progress bar, no table")
+    d.add_argument("--quiet", action="store_true", help="no progress, no table (errors still go to stderr)")
     d.set_defaults(func=_cmd_detect)
     c = sub.add_parser("config", help="print the default configuration as JSON")
     c.set_defaults(func=_cmd_config)
-    s = sub.add_parser("synth", help="write a synthetic scan pair with ground truth")
-    s.add_argument("--out", required=True)
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--point-cloud", action="store_true", help="point clouds instead of meshes")
-    s.add_argument("--quiet", action="store_true")
+    s = sub.add_parser("synth", help="write a synthetic scan pair with ground truth",
+                       description="Write a seeded synthetic room pair: reference.ply, rescan.ply, poses.json "
+                       "and ground_truth/ (result.json and object points) for `ocm eval`. Reads no OCM_* variable.")
+    s.add_argument("--out", required=True, help="folder to write the pair into (required; created when missing)")
+    s.add_argument("--seed", type=int, default=0, help="random seed: the same seed gives the same pair (default 0)")
+    s.add_argument("--point-cloud", action="store_true", help="point clouds instead of meshes (default: meshes)")
+    s.add_argument("--quiet", action="store_true", help="no line saying what was written")
     s.set_defaults(func=_cmd_synth)
     e = sub.add_parser("eval", help="score a result folder against a ground-truth folder")
     e.add_argument("result_dir")
@@ -328,9 +361,12 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--point-tolerance", type=float, default=0.01, help="accuracy / completeness distance (m)")
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=_cmd_eval)
-    b = sub.add_parser("bench", help="run a benchmark suite: every method on seeded synthetic pairs")
+    b = sub.add_parser("bench", help="run a benchmark suite: every method on seeded synthetic pairs",
+                       description="Run and score the methods on a benchmark suite. The only OCM_* variable read "
+                       "is OCM_DGCNN_WEIGHTS (with --descriptor dgcnn).")
     b.add_argument("--suite", choices=["quick", "full", "semi-real", "real", "real-quick", "align"], default="quick",
-                   help="quick: 6 synthetic pairs, full: 34; both add the semi-real cases; semi-real: those alone; "
+                   help="(default quick) quick: 6 synthetic pairs, full: 34; both add the semi-real cases; "
+                   "semi-real: those alone; "
                    "real: the real-scan suite built from ../shared/data (pipeline/realscan.py), "
                    "real-quick: 12 of its pairs; align: the alignment stage (pipeline/alignbench.py)")
     b.add_argument("--methods", nargs="+", help="methods to run (default: all on the synthetic suites; "
@@ -338,16 +374,20 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--detect", action="store_true", help="with --suite align: also run the detection on the real "
                    "revisits and on 2 synthetic pairs (slow)")
     b.add_argument("--descriptor", choices=["fpfh", "dgcnn"],
-                   help="override descriptor.name; a non-default descriptor names its rows METHOD+DESCRIPTOR "
+                   help="override descriptor.name (default fpfh; dgcnn reads its weights from OCM_DGCNN_WEIGHTS); "
+                   "a non-default descriptor names its rows METHOD+DESCRIPTOR "
                    "(merge with an FPFH run for the descriptor table)")
-    b.add_argument("--config", help="JSON configuration for every pair (see `ocm config`)")
-    b.add_argument("--format", choices=["table", "json", "markdown"], default="table")
+    b.add_argument("--config", help="JSON configuration for every pair (see `ocm config`; default: the defaults)")
+    b.add_argument("--format", choices=["table", "json", "markdown"], default="table",
+                   help="how the report is printed (default table)")
     b.add_argument("--cache", help="folder for the generated pairs (default var/bench-cache)")
-    b.add_argument("--out", help="keep every result folder under this folder")
-    b.add_argument("--write", help="also write the markdown report (e.g. bench/RESULTS.md)")
-    b.add_argument("--save-json", help="also write the full report (every pair) as JSON")
-    b.add_argument("--no-semi-real", action="store_true", help="skip the cases from ../shared/data")
-    b.add_argument("--shard", default="0/1", help="K/N: run only the pairs i with i %% N == K (parallel runs)")
+    b.add_argument("--out", help="keep every result folder under this folder (default: kept nowhere)")
+    b.add_argument("--write", help="also write the markdown report (e.g. bench/RESULTS.md; default: not written)")
+    b.add_argument("--save-json", help="also write the full report (every pair) as JSON (default: not written)")
+    b.add_argument("--no-semi-real", action="store_true", help="skip the cases from ../shared/data "
+                   "(default: included when present)")
+    b.add_argument("--shard", default="0/1", help="K/N: run only the pairs i with i %% N == K (parallel runs; "
+                   "default 0/1, all pairs)")
     b.add_argument("--merge", nargs="+", help="merge --save-json reports of shards instead of running")
     b.add_argument("--from-results", help="instead of running: score the result folders a run kept (--out) "
                    "for the pairs it finished")
@@ -371,6 +411,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``ocm``: the exit code. A reader that goes away (``ocm config | head``) ends the command
+    quietly with 141, as SIGPIPE ends other Unix tools, never with a BrokenPipeError message."""
+    try:
+        try:
+            return _main(argv)
+        finally:
+            sys.stdout.flush()
+    except BrokenPipeError:
+        devnull = os.open(os.devnull, os.O_WRONLY)   # nothing more reaches the closed pipe at exit
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141
+
+
+def _main(argv: list[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in SERVICE_COMMANDS:
         try:
@@ -385,6 +439,8 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(str(exc).splitlines()[0] if str(exc) else "bad input")
     except KeyboardInterrupt:
         return _fail("interrupted", 130)
+    except BrokenPipeError:
+        raise
     except Exception as exc:  # internal error: one line, the traceback only on request
         if os.environ.get("OCM_TRACEBACK"):
             raise

@@ -14,11 +14,15 @@ import sys
 
 
 def _serve(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="ocm serve", description="Run the REST API (uvicorn).")
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8000)
-    p.add_argument("--workers", type=int, default=1, help="uvicorn worker processes.")
-    p.add_argument("--log-level", default="info")
+    p = argparse.ArgumentParser(prog="ocm serve", description="Run the REST API (uvicorn). The service's "
+                                f"settings come from OCM_* variables ({SETTINGS_NOTE}); the options below "
+                                "read none (`make serve` passes $OCM_HOST and $OCM_PORT).")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1; 0.0.0.0: "
+                   "every interface)")
+    p.add_argument("--port", type=int, default=8000, help="port to listen on (default 8000)")
+    p.add_argument("--workers", type=int, default=1, help="uvicorn worker processes (default 1)")
+    p.add_argument("--log-level", default="info", help="uvicorn's own log level (default info); the service's "
+                   "records follow OCM_LOG_LEVEL (default INFO)")
     args = p.parse_args(argv)
     import uvicorn
 
@@ -46,12 +50,13 @@ def _serve(argv: list[str]) -> int:
 
 
 def _keys(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="ocm keys", description="Manage API keys.")
+    p = argparse.ArgumentParser(prog="ocm keys", description="Manage API keys, in the database of "
+                                f"OCM_DATABASE_URL (default: the SQLite file ocm.sqlite3 in OCM_DATA_DIR, {DATA_DIR_NOTE}).")
     sub = p.add_subparsers(dest="cmd", required=True)
     c = sub.add_parser("create", help="Create a key for a tenant; prints the key alone on the last line.")
-    c.add_argument("--tenant", required=True)
+    c.add_argument("--tenant", required=True, help="the tenant the key acts for (its jobs are the tenant's)")
     r = sub.add_parser("revoke", help="Revoke a key (give the key itself or its id).")
-    r.add_argument("key_or_id")
+    r.add_argument("key_or_id", help="the key, or its id as `ocm keys list` prints it")
     sub.add_parser("list", help="List keys (ids, tenants, prefixes; never the keys).")
     args = p.parse_args(argv)
 
@@ -81,7 +86,8 @@ def _keys(argv: list[str]) -> int:
 
 
 def _db(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="ocm db", description="The job store's schema (Alembic).")
+    p = argparse.ArgumentParser(prog="ocm db", description="The job store's schema (Alembic), in the database of "
+                                "OCM_DATABASE_URL (default: the SQLite file ocm.sqlite3 in OCM_DATA_DIR).")
     sub = p.add_subparsers(dest="cmd", required=True)
     sub.add_parser("upgrade", help="Migrate the database to the newest revision.")
     sub.add_parser("current", help="Print the database's revision.")
@@ -106,6 +112,10 @@ def _worker(argv: list[str]) -> int:
 
     return worker_main(argv)
 
+
+DATA_DIR_NOTE = "itself by default the repository's var/ocm in a source checkout, else $XDG_DATA_HOME/ocm"
+SETTINGS_NOTE = ("OCM_DATA_DIR, OCM_DATABASE_URL, OCM_BROKER_URL, OCM_AUTH and the others of docs/SERVICE.md, "
+                 "`Settings` in service/settings.py")
 
 COMMANDS = {"serve": _serve, "keys": _keys, "worker": _worker, "db": _db}
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from functools import lru_cache
 from pathlib import Path
 from typing import Literal
@@ -10,10 +11,21 @@ from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
+def default_data_dir() -> Path:
+    """OCM_DATA_DIR's default, the same from every current folder: ``var/ocm`` of the source
+    checkout this package runs from (``make install`` installs it editable), else the user's
+    data folder ``$XDG_DATA_HOME/ocm`` (``~/.local/share/ocm``)."""
+    checkout = Path(__file__).resolve().parent.parent
+    if (checkout / "pyproject.toml").is_file() and (checkout / "service").is_dir():
+        return checkout / "var" / "ocm"
+    return Path(os.environ.get("XDG_DATA_HOME") or Path.home() / ".local" / "share") / "ocm"
+
+
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="OCM_", extra="ignore")
 
-    data_dir: Path = Field(Path("var/ocm"), description="Root of job folders and staged uploads (shared by API and workers).")
+    data_dir: Path = Field(default_factory=default_data_dir, description="Root of job folders and staged uploads "
+                           "(shared by API and workers). Default: the checkout's var/ocm, else $XDG_DATA_HOME/ocm.")
     database_url: str | None = Field(None, description="SQLAlchemy URL; default: SQLite file <data_dir>/ocm.sqlite3.")
     broker_url: str = Field("redis://127.0.0.1:6379/0", description="Celery broker.")
     result_backend: str | None = Field(

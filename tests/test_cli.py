@@ -170,3 +170,82 @@ def test_bench_with_dgcnn_and_no_weights_fails_once_before_any_pair(tmp_path):
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "OCM_DGCNN_WEIGHTS" in lines[0], p.stderr
     assert not any((tmp_path / "cache").glob("*/reference.ply"))     # no pair was generated
+
+
+def test_version():
+    p = run("--version")
+    assert p.returncode == 0 and p.stdout.strip() == "ocm 0.1.0", (p.stdout, p.stderr)
+
+
+@pytest.mark.parametrize("argv", [["config"], ["--help"], ["detect", "--help"]])
+def test_closed_pipe_ends_quietly(argv):
+    """`ocm config | head`: a reader gone before the output is written is no error message."""
+    r, w = os.pipe()
+    os.close(r)   # the reader has gone: every write to the pipe fails
+    env = {k: v for k, v in os.environ.items() if k != "OCM_TRACEBACK"}
+    try:
+        p = subprocess.run([*OCM, *argv], stdout=w, stderr=subprocess.PIPE, text=True, env=env, timeout=60)
+    finally:
+        os.close(w)
+    assert p.stderr == "", p.stderr
+    assert p.returncode in (0, 141)   # 141 (as SIGPIPE) where the command saw the pipe closed
+
+
+def test_detect_help_states_units_formats_and_exit_codes():
+    p = run("detect", "--help")
+    assert p.returncode == 0
+    assert "metres" in p.stdout and "PLY" in p.stdout and "NPY" in p.stdout
+    assert "0 done, 2 bad input" in p.stdout and "1 internal error" in p.stdout
+
+
+HELP = {"serve": ["--host", "--port", "--workers", "--log-level"],
+        "worker": ["--concurrency", "--loglevel", "--beat", "--hostname", "--pool"],
+        "synth": ["--out", "--seed", "--point-cloud", "--quiet"],
+        "bench": ["--suite", "--methods", "--descriptor", "--format", "--cache", "--shard", "--out"]}
+
+
+@pytest.mark.parametrize("command", sorted(HELP))
+def test_every_option_has_help_and_its_default(command):
+    import re
+    p = run(command, "--help")
+    assert p.returncode == 0, p.stderr
+    entries = {}   # the "options:" section: an entry per option, its continuation lines with it
+    for line in p.stdout.split("options:", 1)[1].splitlines():
+        if line.startswith("  -"):
+            spec = line.split("  ")[1].strip()
+            key = [w.strip(",") for w in spec.split() if w.startswith("--")][0]
+            entries[key] = line[2 + len(spec):]
+        elif line.startswith("   ") and entries:
+            entries[key] += " " + line.strip()
+    for opt in HELP[command]:
+        assert entries.get(opt, "").strip(), (opt, p.stdout)
+        assert re.search("default|required", entries[opt].lower()) or opt in ("--quiet", "--hostname"), (opt, entries[opt])
+    assert "OCM_" in p.stdout
+
+
+def test_keys_help_names_the_database():
+    p = run("keys", "--help")
+    assert p.returncode == 0 and "OCM_DATABASE_URL" in p.stdout and "OCM_DATA_DIR" in p.stdout
+
+
+def test_default_data_dir_is_the_same_from_every_folder(tmp_path, monkeypatch):
+    """`ocm keys create` from another folder uses the same database as from the repository."""
+    from service.settings import Settings
+    monkeypatch.delenv("OCM_DATA_DIR", raising=False)
+    monkeypatch.delenv("OCM_DATABASE_URL", raising=False)
+    root = Path(__file__).resolve().parent.parent
+    monkeypatch.chdir(root)
+    here = Settings()
+    monkeypatch.chdir(tmp_path)
+    there = Settings()
+    assert there.data_dir.is_absolute() and there.data_dir == here.data_dir == root / "var" / "ocm"
+    assert there.db_url == here.db_url
+    monkeypatch.setenv("OCM_DATA_DIR", str(tmp_path / "d"))   # the variable still wins
+    assert Settings().data_dir == tmp_path / "d"
+
+
+def test_default_data_dir_outside_a_checkout(tmp_path, monkeypatch):
+    import service.settings as settings
+    monkeypatch.setattr(settings, "__file__", str(tmp_path / "site-packages" / "service" / "settings.py"))
+    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "xdg"))
+    assert settings.default_data_dir() == tmp_path / "xdg" / "ocm"
