@@ -145,9 +145,9 @@ def check_units(ref_points: np.ndarray, res_points: np.ndarray, ref_spacing: flo
                 hint = (f"the rescan looks like {unit} against a reference in metres" if r > 1
                         else f"the reference looks like {unit} against a rescan in metres")
                 raise InputError(
-                    f"alignment: the rescan is {ratio:.3g} times {'larger' if r > 1 else 'as large as'} the "
-                    f"reference (extent {e_res:.3g} vs {e_ref:.3g}); {hint}: likely factor {factor:.0f}, "
-                    f"convert both scans to metres", "units_mismatch")
+                    f"alignment: the rescan's extent is {ratio:.3g} times the reference's ({e_res:.3g} vs "
+                    f"{e_ref:.3g}); {hint}: likely factor {factor:.0f}, convert both scans to metres",
+                    "units_mismatch")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -628,8 +628,9 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
     conf = _confidence(ov, cfg) * margin
     if ov < cfg.min_overlap:
         raise InputError(f"alignment: the scans overlap too little to trust an alignment ({100 * ov:.0f} % of "
-                         f"points within {100 * cfg.overlap_distance:.0f} cm after the best alignment, need "
-                         f"{100 * cfg.min_overlap:.0f} %); are they scans of one scene?", "alignment_failed")
+                         f"their wall and furniture points within {100 * cfg.overlap_distance:.0f} cm after the best "
+                         f"alignment found, need {100 * cfg.min_overlap:.0f} %); are they scans of one scene?",
+                         "alignment_failed")
     return Alignment(m, cfg.mode, name, fit, rmse, ov, conf, up_ref, up_res,
                      time.perf_counter() - t0, [(c[0], round(c[2], 3)) for c in candidates])
 
