@@ -10,8 +10,8 @@ x-ocm-env: &ocm-env
   OCM_AUTH: "on"
   OCM_MAX_UPLOAD_BYTES: "2147483648"
   OCM_RETENTION_DAYS: "7"
-  # /metrics answers only requests with "Authorization: Bearer <token>" (403 while unset)
-  OCM_METRICS_TOKEN: ${OCM_METRICS_TOKEN:-change-me}
+  # /metrics answers only "Authorization: Bearer $OCM_METRICS_TOKEN" (403 while it is unset)
+  OCM_METRICS_TOKEN: ${OCM_METRICS_TOKEN:-}
 
 services:
   redis:
