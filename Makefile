@@ -50,7 +50,7 @@ test-fast: install
 bench-speed: install
 	$(PY) bench/speed.py
 
-# the quality benchmark (issue 3): every method on the seeded synthetic suite (+ semi-real cases
+# the quality benchmark: every method on the seeded synthetic suite (+ semi-real cases
 # when ../shared/data is present); full = 34 pairs, about 40 s a pair for all five methods here
 bench-quick: install
 	nice $(OCM) bench --suite quick --format markdown
@@ -60,7 +60,7 @@ bench-full: install
 	nice $(OCM) bench --suite full --format table --write bench/RESULTS.md --save-json var/bench/full.json \
 	  --out var/bench/results
 
-# the real-scan suite (issue 10; pipeline/realscan.py): cases built from ../shared/data into
+# the real-scan suite (pipeline/realscan.py): cases built from ../shared/data into
 # var/bench-cache; real-quick = 12 of its pairs. bench-real runs two shards in parallel (logs in
 # var/bench/real-K.log), merges them and writes the real section of bench/RESULTS.md
 bench-real-quick: install
@@ -76,7 +76,7 @@ bench-real: install
 	$(OCM) bench --suite real --merge var/bench/real-0.json var/bench/real-1.json --format table \
 	  --write bench/RESULTS.md --save-json var/bench/real.json
 
-# the descriptor comparison (issue 4): `ours` with DGCNN descriptors on the same pairs, merged
+# the descriptor comparison: `ours` with DGCNN descriptors on the same pairs, merged
 # with the FPFH run into bench/RESULTS.md (its "Descriptors" table); needs the weights
 DGCNN_WEIGHTS ?= $(or $(OCM_DGCNN_WEIGHTS),../shared/models/dgcnn_semseg_s3dis_area6.t7)
 bench-dgcnn: install

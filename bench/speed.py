@@ -1,7 +1,7 @@
 """Speed benchmark (``make bench-speed``): a point-cloud pair of about 100k points per scan,
 120 views rendered at 320 x 240, end to end on this machine; prints each stage's seconds.
 
-Target (issue 2): at most 30 s end to end on the 2-core development machine.
+Target: at most 30 s end to end on the 2-core development machine.
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@
     >>> result = detect_changes("reference.ply", "rescan.ply", poses="poses.json")
     >>> result.write("out/")
 
-Stages, one module each (docs/METHOD.md): ``io`` and ``views`` (inputs), ``render`` and
+Stages, one module each (docs/PIPELINE.md): ``io`` and ``views`` (inputs), ``render`` and
 ``detection`` with ``threshold`` (step 1), ``supervoxels`` (VCCS), ``features``
 (descriptors), ``registration`` (step 2), ``optimization`` (step 3), ``objects`` (step 4),
 ``result`` (the result folder); ``pipeline`` strings them together.

@@ -1,4 +1,4 @@
-"""The alignment benchmark: ``ocm bench --suite align`` (issue 11).
+"""The alignment benchmark: ``ocm bench --suite align``.
 
 Three groups of trials, each scored on the alignment stage alone (:func:`pipeline.alignment.align_scans`,
 default config), and, with ``detect=True``, on the detection that follows:

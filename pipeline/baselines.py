@@ -6,7 +6,7 @@
 - ``taneja`` (Taneja et al.): step 1, then a binary labelling of a voxel grid of each scan
   by one s-t min cut (PyMaxflow). Unaries: p(changed) = ``p_detected`` for a voxel holding
   initially changed points, ``p_other`` elsewhere. Pairwise, between 6-neighbouring occupied
-  voxels i, j (METHOD.md): gamma / (sum over images of ||rgb_i - rgb_j||^2 + 1). We have
+  voxels i, j (Taneja et al.'s colour term): gamma / (sum over images of ||rgb_i - rgb_j||^2 + 1). We have
   scans, not images: the sum runs over the two scans, each contributing the squared difference
   of the two voxels' mean colours (in [0, 1]) when it has points in both (no colour: 0).
   ``p_other`` must be below 0.5: with 0.5 every voxel connected to a detection would tie and

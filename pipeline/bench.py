@@ -4,7 +4,7 @@
     ocm bench --suite quick|full|real|real-quick [--methods ours palazzolo ...] [--format table|json|markdown]
 
 A *case* is a named scenario with its :class:`~pipeline.synth.SynthConfig` and a seed.
-``quick`` has 6 pairs, ``full`` 34 (every scenario of issue 3). Each pair is generated
+``quick`` has 6 pairs, ``full`` 34 (every scenario of :mod:`pipeline.synth`). Each pair is generated
 into a cache folder once, all methods run on it through
 :func:`pipeline.pipeline.run_methods` (shared stages computed once; each method's
 ``seconds`` are the stages it needs, as if run alone), and each result is scored with

@@ -1,6 +1,6 @@
 """Configuration of every stage, as pydantic models.
 
-One model per stage, in the order of ``docs/METHOD.md``; :class:`PipelineConfig`
+One model per stage, in the order the stages run (``docs/PIPELINE.md``); :class:`PipelineConfig`
 strings them together. Unknown keys are refused everywhere (``extra="forbid"``),
 so a typo in a config file is an error rather than a silently ignored setting.
 Defaults are the paper's values where the paper gives one, else the released code's,

@@ -9,8 +9,8 @@ and returns the split of maximal (approximate) posterior. Special cases, each te
 - ``nu = 0, kappa = 0``: minimum-error thresholding (Kittler & Illingworth 1986);
 - ``nu -> inf, tau -> 0, kappa = 0``: Otsu (1979). With ``nu = inf`` every class variance
   is pinned to ``tau**2`` and the score is dominated by ``-(d0 + d1) / tau**2``, the
-  within-class scatter that Otsu minimises. (METHOD.md lists Otsu under nu = 0; that
-  setting is MET.)
+  within-class scatter that Otsu minimises. (nu = 0 is not Otsu:
+  that setting is MET.)
 - ``kappa -> inf``: the ``omega``-th weighted percentile.
 
 All functions take counts ``n`` (B,) >= 0 and ascending bin values ``x`` (B,) and return

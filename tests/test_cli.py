@@ -249,3 +249,18 @@ def test_default_data_dir_outside_a_checkout(tmp_path, monkeypatch):
     monkeypatch.setattr(settings, "__file__", str(tmp_path / "site-packages" / "service" / "settings.py"))
     monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "xdg"))
     assert settings.default_data_dir() == tmp_path / "xdg" / "ocm"
+
+
+def test_texts_point_to_files_that_exist_and_name_no_issue_numbers():
+    """README, docs, module texts and --help: no link to a docs file the repository lacks, no
+    "issue 3" (a newcomer has neither)."""
+    import re
+    root = Path(__file__).resolve().parent.parent
+    texts = {p: p.read_text(encoding="utf-8") for p in [root / "README.md", root / "Makefile",
+                                                        *(root / "docs").glob("*.md"),
+                                                        *(root / "pipeline").rglob("*.py")]}
+    texts["ocm --help"] = run("--help").stdout + run("detect", "--help").stdout + run("bench", "--help").stdout
+    for where, text in texts.items():
+        assert not re.search(r"\bissues? \d+", text), where
+        for doc in re.findall(r"docs/[\w-]+\.md", text):
+            assert (root / doc).is_file(), (where, doc)

@@ -1,6 +1,6 @@
 """Learned per-point descriptors: DGCNN (Wang et al. 2019) trained for S3DIS semantic segmentation.
 
-The paper (step 2 of ``docs/METHOD.md``) matches points with features from the encoder
+The paper (step 2, registration; ``docs/PIPELINE.md``) matches points with features from the encoder
 of a DGCNN pretrained for semantic segmentation. This module holds
 
 * :class:`DGCNNSemSeg`, the semantic-segmentation network written here in torch with the
