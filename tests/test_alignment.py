@@ -122,6 +122,35 @@ def test_turned_synthetic_pair_is_found_by_auto(synth_scans):
     assert exc.value.code == "alignment_failed"
 
 
+def _y_up(yaw_deg: float, t) -> np.ndarray:
+    """4x4 taking a z-up frame to a +y-up one (ARKit), turned by ``yaw_deg`` about the new up."""
+    m = np.eye(4)
+    m[:3, :3] = Rotation.from_euler("y", yaw_deg, degrees=True).as_matrix() @ rotation_onto(
+        np.array([0, 0, 1.0]), np.array([0, 1.0, 0]))
+    m[:3, 3] = t
+    return m
+
+
+def test_y_up_rescan_is_aligned_to_a_z_up_reference(synth_scans):
+    ref, res = synth_scans
+    to_file = _y_up(33.0, [0.4, 1.2, -0.7])              # the rescan as a +y-up device stores it
+    moved = transform_points(to_file, res.points)
+    al = align_scans(ref.points, moved, AlignmentConfig())
+    assert al.up_rescan.to_dict()["axis"] == "+y" and al.up_reference.to_dict()["axis"] == "+z"
+    t_err, r_err = _error(al.matrix, np.linalg.inv(to_file), ref.points)
+    assert t_err < 0.02 and r_err < 0.5, (t_err, r_err)
+
+
+@pytest.mark.shared_data
+def test_y_up_real_revisit_is_aligned():
+    a, _, sem_a, _ = _real("scene0003_00")
+    b, _, sem_b, _ = _real("scene0003_01")
+    moved = transform_points(_y_up(-71.0, [1.0, 0.3, 2.0]), b)
+    al = align_scans(a, moved, AlignmentConfig())
+    rms, walls = structure_agreement(a, sem_a, moved, sem_b, al.matrix)
+    assert rms < 0.03 and walls > 0.8, (rms, walls)
+
+
 @pytest.mark.parametrize("factor", [100, 10])
 def test_rescan_in_other_units_is_refused_naming_the_factor(synth_scans, factor):
     ref, res = synth_scans
