@@ -158,6 +158,10 @@ def _cmd_detect(args) -> int:
     finally:
         close()
     out = result.write(args.out, debug=args.debug)
+    al = result.inputs.get("alignment") or {}
+    if al.get("mode") == "off" and al.get("overlap", 1.0) < cfg.alignment.min_overlap:   # even with --quiet
+        print(f"ocm: warning: with --align off the scans overlap by {100 * al['overlap']:.0f} % only: they may "
+              "not be aligned (--align auto aligns them)", file=sys.stderr)
     if not args.quiet:
         print_objects(result.to_dict())
         t = result.timings_s

@@ -206,6 +206,21 @@ def test_cli_refuses_a_centimetre_rescan_with_exit_2_and_one_line(synth_scans, t
     assert len(lines) == 1 and "factor 100" in lines[0], p.stderr
 
 
+@pytest.mark.slow
+def test_cli_warns_when_off_leaves_unaligned_scans(synth_scans, tmp_path):
+    ref, res = synth_scans
+    write_points_ply(tmp_path / "ref.ply", ref.points, ref.colors)
+    write_points_ply(tmp_path / "res.ply", transform_points(_rigid(90.0, [1.0, 2.0, 0.0]), res.points), res.colors)
+    env = {k: v for k, v in os.environ.items() if k != "OCM_TRACEBACK"}
+    args = [sys.executable, "-m", "pipeline.cli", "detect", tmp_path / "ref.ply", tmp_path / "res.ply",
+            "--method", "c2c", "--quiet"]
+    off = subprocess.run([*args, "--align", "off", "--out", tmp_path / "off"], capture_output=True, text=True,
+                         env=env, timeout=300)
+    assert off.returncode == 0 and "may not be aligned" in off.stderr, off.stderr
+    auto = subprocess.run([*args, "--out", tmp_path / "auto"], capture_output=True, text=True, env=env, timeout=300)
+    assert auto.returncode == 0 and "warning" not in auto.stderr, auto.stderr
+
+
 def test_config_takes_the_mode_and_refuses_others():
     assert PipelineConfig().alignment.mode == "auto"
     assert PipelineConfig.model_validate({"alignment": {"mode": "refine"}}).alignment.mode == "refine"
