@@ -289,6 +289,10 @@ class ObjectsConfig(_Strict):
         True, description="Points of the floor (within 5 cm of the local floor height, z up) leave every "
         "object: the floor an object stood on is not part of it, and a motion along the floor carries the "
         "floor onto the floor. Ours.")
+    trim_one_sided: bool = Field(
+        True, description="A removed (added) object keeps only its points that the rescan (reference) does "
+        "not hold within absent_distance: what is still there (the wall behind, a neighbour's edge that step 3 "
+        "took along) is not what is gone. Ours.")
     side_min_share: float = Field(
         0.15, ge=0, le=1, description="A side with less than this share of the object's points counts as absent.")
 

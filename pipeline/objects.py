@@ -42,7 +42,8 @@
    goes on unchanged (``max_continuation``, :func:`continuation_share`): objects go or come
    whole, and a gap in the other scan (a hole) cuts pieces out of whatever it covers. Nor when
    more than ``max_support_share`` of it is support (:func:`support_mask`, the floor): floor
-   revealed where something stood, or a gap in the floor, is no object.
+   revealed where something stood, or a gap in the floor, is no object. A kept one-sided object
+   keeps only its points that the other scan does not hold (``trim_one_sided``).
 5. **Filter.** Objects with fewer than ``min_points`` points, a bounding-box diagonal under
    ``min_extent``, or thinner than ``min_thickness`` (a flat patch: a hole in one scan
    that the other scan fills) are dropped, and so are objects the other scan explains
@@ -421,8 +422,15 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
     for change, score, matrix, ia, ib in found:
         if config.drop_support:   # the floor an object stands on is not part of it
             ia, ib = ia[~support[0][ia]], ib[~support[1][ib]]
-            if len(ia) + len(ib) < config.min_points:
-                continue
+        if config.trim_one_sided and change in ("removed", "added"):
+            # what is gone (new) is what the other scan does not hold; the rest (the wall behind,
+            # a neighbour's edge that step 3 took along) is still there
+            if change == "removed":
+                ia = ia[~np.isfinite(tree_res.query(ref_points[ia], distance_upper_bound=config.absent_distance)[0])]
+            else:
+                ib = ib[~np.isfinite(tree_ref.query(res_points[ib], distance_upper_bound=config.absent_distance)[0])]
+        if len(ia) + len(ib) < config.min_points:
+            continue
         side_a = ObjectSide(ref_points[ia], ref_colors[ia] if ref_colors is not None else None, ia) if len(ia) else None
         side_b = ObjectSide(res_points[ib], res_colors[ib] if res_colors is not None else None, ib) if len(ib) else None
         objects.append(ChangedObject(len(objects), change, score, matrix, side_a, side_b))

@@ -73,15 +73,20 @@ class _Progress:
         return self.timings
 
 
-UP_TURN_DEG = 1.0    # scans whose up is tilted more than this from +z are turned into a z-up frame
+UP_TURN_DEG = 1.0      # scans whose up is tilted more than this from +z are turned into a z-up frame...
+UP_LEVEL_MAX_DEG = 15.0  # ...by at most this much when the up comes from the scan itself (the floor)
 
 
 def working_frame(up: UpEstimate, max_tilt_deg: float = UP_TURN_DEG) -> np.ndarray:
     """4x4 rotation taking the estimated ``up`` onto +z, or the identity when up is within
-    ``max_tilt_deg`` of +z already (a z-up scan is left exactly as it is)."""
+    ``max_tilt_deg`` of +z already (a z-up scan is left exactly as it is). An up estimated from
+    the scan's floor turns it by at most ``UP_LEVEL_MAX_DEG`` (levelling): on a partial scan the
+    largest plane may be a wall (a 3RScan sub-scan's estimate lies 89 degrees off its true up);
+    an up from camera poses (their upright axes) may turn it by any angle (+y-up captures)."""
     v = np.asarray(up.vector, dtype=float)
     m = np.eye(4)
-    if np.degrees(np.arccos(np.clip(v[2] / np.linalg.norm(v), -1, 1))) > max_tilt_deg:
+    tilt = np.degrees(np.arccos(np.clip(v[2] / np.linalg.norm(v), -1, 1)))
+    if tilt > max_tilt_deg and (up.method == "poses" or tilt <= UP_LEVEL_MAX_DEG):
         m[:3, :3] = rotation_onto(v, np.array([0.0, 0.0, 1.0]))
     return m
 

@@ -194,14 +194,15 @@ def test_removed_and_added_boxes(moved_scene):
     objs = extract_objects(ref, None, ref_changed, floor, None, np.zeros(n_floor, bool), [])
     assert [o.change for o in objs] == ["removed"]
     assert objs[0].rescan is None and objs[0].transform is None
-    # all of the box but the few edge points at floor level on a level surface (floor: drop_support)
-    assert len(objs[0].reference.index) >= 0.99 * ref_changed.sum()
+    # all of the box but its lowest few centimetres, which the rescan's floor explains (the
+    # floor: drop_support; what is still there: trim_one_sided)
+    assert len(objs[0].reference.index) >= 0.9 * ref_changed.sum()
     assert objs[0].score > 0.9                      # the rescan has nothing where it stood
     # added: the box is in the rescan only
     objs = extract_objects(floor, None, np.zeros(n_floor, bool), res, None, res_changed, [])
     assert [o.change for o in objs] == ["added"]
     assert objs[0].reference is None and objs[0].transform is None
-    assert len(objs[0].rescan.index) >= 0.99 * res_changed.sum()
+    assert len(objs[0].rescan.index) >= 0.9 * res_changed.sum()
 
 
 def test_flat_patch_is_dropped():

@@ -191,18 +191,22 @@ def test_support_mask_is_the_real_floor(crop):
 
 
 def test_a_y_up_capture_gives_the_z_up_result(crop):
-    # the same real pair (a table removed) given z up and given +y up (as ARKit and many RGB-D
-    # sequences write it): up is estimated, the run works z up and its objects come back in the
-    # input's frame; without the turn, views and the floor model assume z and the run differs
+    # the same real pair (a table removed) and its camera poses given z up and given +y up (as
+    # ARKit and many RGB-D sequences write them): up comes from the cameras' upright axes, the
+    # run works z up and its objects come back in the input's frame
+    from dataclasses import replace
     from pipeline import detect_changes
     pts, col, ins, nyu = crop
     gone = ins == np.bincount(ins[nyu == TABLE]).argmax()
     res, res_col = _rescan(pts[~gone], col[~gone])
     y_up = np.eye(4)
     y_up[:3, :3] = [[1, 0, 0], [0, 0, 1], [0, -1, 0]]          # z -> y
+    cams = _views(pts)
     runs = {}
     for name, m in (("z", np.eye(4)), ("y", y_up)):
-        runs[name] = detect_changes(_scan(transform_points(m, pts), col), _scan(transform_points(m, res), res_col))
+        poses = [replace(c, camera_to_world=m @ c.camera_to_world) for c in cams]
+        runs[name] = detect_changes(_scan(transform_points(m, pts), col), _scan(transform_points(m, res), res_col),
+                                    poses=poses)
     z, y = runs["z"], runs["y"]
     assert y.inputs["up"]["axis"] == "+y" and y.inputs["up"]["turned_to_z_up"]
     assert not z.inputs["up"]["turned_to_z_up"]
@@ -239,3 +243,25 @@ def test_step4_a_slid_real_table_takes_no_floor(crop):
     without = floor_points(drop_support=False)     # 45 floor points here
     assert without > 30
     assert floor_points() < 0.4 * without           # 15: the rest next to the legs, not level
+
+
+def test_a_tilted_real_scan_is_levelled(crop):
+    # a real scan that was never levelled (one ScanNet room's floor is 7.6 deg off its z): the
+    # pair tilted by 8 deg, no poses. Up is estimated from the floor, the run is levelled and
+    # gives what the level pair gives, in the tilted frame. (On this crop the unlevelled run
+    # happens to find the same; on the tilted ScanNet room the furniture prior needs it.)
+    from pipeline import detect_changes
+    from scipy.spatial.transform import Rotation
+    pts, col, ins, nyu = crop
+    gone = ins == np.bincount(ins[nyu == TABLE]).argmax()
+    res, res_col = _rescan(pts[~gone], col[~gone])
+    tilt = np.eye(4)
+    tilt[:3, :3] = Rotation.from_euler("x", 8, degrees=True).as_matrix()
+    level = detect_changes(_scan(pts, col), _scan(res, res_col))
+    tilted = detect_changes(_scan(transform_points(tilt, pts), col), _scan(transform_points(tilt, res), res_col))
+    assert tilted.inputs["up"]["turned_to_z_up"] and 6 < tilted.inputs["up"]["tilt_deg"] < 10
+    assert [o.change for o in tilted.objects] == [o.change for o in level.objects]
+    assert "removed" in [o.change for o in level.objects]
+    for a, b in zip(level.objects, tilted.objects):
+        pb = transform_points(np.linalg.inv(tilt), b.reference.points)
+        assert np.linalg.norm(a.reference.points.mean(0) - pb.mean(0)) < 0.05
