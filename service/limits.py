@@ -35,6 +35,17 @@ BOUNDS: dict[tuple[str, str], tuple[float | None, float | None]] = {
     ("registration", "top_k"): (None, 20),
     ("objects", "voxel_size"): (0.01, None),
     ("objects", "icp_iterations"): (None, 500),
+    ("alignment", "max_points"): (None, 400_000),
+    ("alignment", "icp_points"): (None, 100_000),
+    ("alignment", "screen_points"): (None, 30_000),
+    ("alignment", "probe_points"): (None, 50_000),
+    ("alignment", "icp_iterations"): (None, 300),
+    ("alignment", "ransac_iterations"): (None, 1_000_000),
+    ("alignment", "refine_hypotheses"): (None, 30),
+    ("alignment", "translations_per_yaw"): (None, 20),
+    ("alignment", "voxel"): (0.005, None),
+    ("alignment", "fpfh_voxel"): (0.01, None),
+    ("alignment", "correlation_cell"): (0.02, None),
 }
 MAX_LIST = {("views", "pitch_deg"): 16}
 # paths on the worker's machine are the operator's business (OCM_DGCNN_WEIGHTS), never a client's

@@ -202,6 +202,8 @@ def test_config_values_are_bounded(client, pair):
     assert_problem(submit(client, pair, config={"input": {"max_points": 10**9}}), 422, "bad_config")
     assert_problem(submit(client, pair, config={"views": {"width": 100_000}}), 422, "bad_config")
     assert_problem(submit(client, pair, config={"input": {"sample_spacing": 1e-6}}), 422, "bad_config")
+    b = assert_problem(submit(client, pair, config={"alignment": {"ransac_iterations": 10**8}}), 422, "bad_config")
+    assert b["errors"][0]["loc"] == ["alignment", "ransac_iterations"]
     b = assert_problem(submit(client, pair, config={"descriptor": {"dgcnn_weights": "/etc/passwd"}}), 422, "bad_config")
     assert "operator" in b["detail"]
     r = submit(client, pair, config={"registration": {"ransac_iterations": 20_000}})
