@@ -40,15 +40,11 @@ from .alignment import align_scans, max_motion, rotation_angle_deg
 from .config import AlignmentConfig, PipelineConfig
 from .errors import InputError
 from .io import scan_from_arrays, transform_points
+from .semireal import default_data_root
 
 STRUCTURE = (1, 2, 22)      # NYU40 wall, floor, ceiling
 RMS_MAX, REACH, WALL_MIN = 0.03, 0.10, 0.5
 OFFSET_T, OFFSET_R = 0.05, 2.0
-
-
-def shared_data_root() -> Path:
-    """``$OCM_SHARED_DATA`` or ``../shared/data`` beside the repository."""
-    return Path(os.environ.get("OCM_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 
 
 def revisit_pairs(root: Path) -> list[tuple[str, str]]:
@@ -156,7 +152,7 @@ def run_align_suite(data_root: str | Path | None = None, offsets: int = 2, seed:
                     detect_pairs: int = 2, synthetic: bool = True,
                     log: Callable[[str], None] | None = None) -> dict:
     """All trials; returns {"rows": [summary per group], "trials": {group: [per-trial dicts]}}."""
-    root = Path(data_root) if data_root else shared_data_root()
+    root = Path(data_root) if data_root else default_data_root()
     rng = np.random.default_rng(seed)
     cfg = AlignmentConfig()
     trials: dict[str, list[dict]] = {"revisits": [], "offset-real": [], "offset-synthetic": [], "residual": [],

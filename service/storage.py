@@ -51,7 +51,7 @@ class Storage:
         for p in self.uploads.iterdir():
             host, _, rest = p.name.partition(".")
             pid = rest.partition(".")[0]
-            if host != _HOST or not pid.isdigit() or int(pid) == os.getpid() or _pid_alive(int(pid)):
+            if host != _HOST or not pid.isdigit() or int(pid) == os.getpid() or pid_alive(int(pid)):
                 continue
             shutil.rmtree(p, ignore_errors=True)
             n += 1
@@ -169,7 +169,8 @@ class Storage:
 _HOST = socket.gethostname().replace(".", "_") or "host"
 
 
-def _pid_alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Is process ``pid`` on this host alive (a zombie is not)?"""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

@@ -21,6 +21,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.alignment import (align_scans, estimate_up, max_motion, rotation_angle_deg, rotation_onto,
                                 up_from_poses)
+from pipeline.alignbench import structure_agreement
 from pipeline.config import AlignmentConfig, PipelineConfig
 from pipeline.errors import InputError
 from pipeline.io import scan_from_arrays, transform_points, write_points_ply
@@ -65,22 +66,6 @@ def _real(scene: str):
     sem = np.load(_need(SCANNET / f"{scene}_sem_label.npy"))
     ins = np.load(_need(SCANNET / f"{scene}_ins_label.npy"))
     return v[:, :3], v[:, 3:] / 255.0, sem, ins
-
-
-def structure_agreement(ref_pts, ref_sem, res_pts, res_sem, m, reach=0.1):
-    """(point-to-plane RMS m of the rescan's structure points within ``reach`` of the reference's
-    structure, share of its wall points that have one): the bench's success measure."""
-    a = ref_pts[np.isin(ref_sem, STRUCTURE)]
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(a))
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.1, max_nn=30))
-    nrm = np.asarray(pcd.normals)
-    sel = np.isin(res_sem, STRUCTURE)
-    q = transform_points(m, res_pts[sel])
-    d, j = cKDTree(a).query(q, distance_upper_bound=reach)
-    hit = np.isfinite(d)
-    p2p = np.abs(np.einsum("ij,ij->i", q[hit] - a[j[hit]], nrm[j[hit]]))
-    walls = res_sem[sel] == 1
-    return float(np.sqrt(np.mean(p2p ** 2))), float(hit[walls].mean())
 
 
 # ----------------------------------------------------------------------------------------------

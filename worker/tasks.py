@@ -20,7 +20,7 @@ from service.logs import job_id_var
 from service.maintenance import cleanup as _cleanup
 from service.queue import CLEANUP, DELIVER_WEBHOOK, RUN_JOB
 from service.settings import get_settings
-from service.storage import Storage
+from service.storage import Storage, pid_alive
 from service.webhooks import signed_request, webhook_secret
 from worker.app import app
 
@@ -35,25 +35,11 @@ class Superseded(Cancelled):
 IN_POOL_CHILD = False  # set in prefork pool processes (worker.app's worker_process_init)
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    try:
-        with open(f"/proc/{pid}/stat") as fh:
-            return fh.read().rsplit(")", 1)[-1].split()[0] != "Z"
-    except OSError:
-        return True
-
-
 def worker_gone_on(node: str):
     """worker_gone for claim(): a process of this very node (same machine) that no longer exists."""
     def gone(worker: str) -> bool:
         w_node, _, pid = worker.rpartition(":")
-        return w_node == node and pid.isdigit() and int(pid) != os.getpid() and not _pid_alive(int(pid))
+        return w_node == node and pid.isdigit() and int(pid) != os.getpid() and not pid_alive(int(pid))
     return gone
 
 
