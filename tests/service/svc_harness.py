@@ -198,6 +198,17 @@ class Deployment:
             r.delete(k)
 
 
+def wait_mid_run(client, jid: str, attempt: int, timeout: float = 180.0, interval: float = 0.1):
+    """The job once its attempt ``attempt`` is running past load/views (to kill its worker then);
+    fails when the job ends first."""
+    def ready():
+        j = client.get(f"/v1/jobs/{jid}").json()
+        assert j["status"] not in ("succeeded", "failed", "cancelled"), f"job ended before it was killed: {j}"
+        return j if (j["status"] == "running" and j["attempts"] == attempt
+                     and j["progress"]["stage"] not in (None, "load", "views")) else None
+
+    return wait_for(ready, timeout, interval, f"attempt {attempt} to be mid-run")
+
 def submit(client: httpx.Client, pair: dict, config: dict | None = FAST_CONFIG, headers: dict | None = None,
            **fields) -> httpx.Response:
     files = {}

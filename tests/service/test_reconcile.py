@@ -27,7 +27,7 @@ from service import jobstore
 from service.db import Job, session_scope, utcnow
 from service.queue import job_ids_in_broker
 from service.reconcile import reconcile
-from svc_harness import REDIS_URL, Proc, free_port, submit, wait_final, wait_for
+from svc_harness import REDIS_URL, Proc, free_port, submit, wait_final, wait_for, wait_mid_run
 
 SLOW_CONFIG = {"input": {"sample_spacing": 0.03}, "registration": {"ransac_iterations": 1500}}
 QUICK = dict(OCM_HEARTBEAT_INTERVAL_S=1, OCM_HEARTBEAT_TIMEOUT_S=6, OCM_RECONCILE_INTERVAL_S=1,
@@ -169,16 +169,6 @@ def test_metrics_count_orphaned_running_jobs(svc, client, pair):
 
 
 # --- real workers ----------------------------------------------------------------------------------
-
-def wait_mid_run(client, jid: str, attempt: int):
-    def ready():
-        j = client.get(f"/v1/jobs/{jid}").json()
-        assert j["status"] not in ("succeeded", "failed", "cancelled"), f"job ended before it was killed: {j}"
-        return j if (j["status"] == "running" and j["attempts"] == attempt
-                     and j["progress"]["stage"] not in (None, "load", "views")) else None
-
-    return wait_for(ready, 180, 0.1, f"attempt {attempt} to be mid-run")
-
 
 @pytest.mark.slow
 @pytest.mark.timeout(600)

@@ -10,7 +10,7 @@ import time
 
 import pytest
 
-from svc_harness import submit, wait_final, wait_for
+from svc_harness import submit, wait_final, wait_for, wait_mid_run
 
 # slower than the other tests' config, so that there is time to kill a worker mid-job
 SLOW_CONFIG = {"input": {"sample_spacing": 0.03}, "registration": {"ransac_iterations": 1500}}
@@ -22,16 +22,6 @@ def worker_pid_of(svc, jid: str) -> int:
 
     job = jobstore.get(svc.db_url, jid)
     return int(job.worker.rsplit(":", 1)[1])
-
-
-def wait_mid_run(client, jid: str, attempt: int):
-    def ready():
-        j = client.get(f"/v1/jobs/{jid}").json()
-        assert j["status"] not in ("succeeded", "failed", "cancelled"), f"job ended before it was killed: {j}"
-        return j if (j["status"] == "running" and j["attempts"] == attempt
-                     and j["progress"]["stage"] not in (None, "load", "views")) else None
-
-    return wait_for(ready, 120, 0.05, f"attempt {attempt} to be mid-run")
 
 
 def pid_alive(pid: int) -> bool:
@@ -55,7 +45,7 @@ def svc(deployment_factory):
 def test_pool_child_killed_mid_job_is_redelivered_and_succeeds(svc, pair):
     with svc.client(svc.key) as c:
         jid = submit(c, pair, config=SLOW_CONFIG).json()["id"]
-        wait_mid_run(c, jid, 1)
+        wait_mid_run(c, jid, 1, timeout=120, interval=0.05)
         pid = worker_pid_of(svc, jid)
         assert pid in svc.worker.children()
         os.kill(pid, signal.SIGKILL)
@@ -72,7 +62,7 @@ def test_attempt_cap_fails_the_job_with_a_clear_code(svc, pair):
     with svc.client(svc.key) as c:
         jid = submit(c, pair, config=SLOW_CONFIG).json()["id"]
         for attempt in (1, 2):
-            wait_mid_run(c, jid, attempt)
+            wait_mid_run(c, jid, attempt, timeout=120, interval=0.05)
             os.kill(worker_pid_of(svc, jid), signal.SIGKILL)
         job = wait_final(c, jid, 180)
         assert job["status"] == "failed" and job["error"]["code"] == "attempts_exhausted", job
@@ -89,7 +79,7 @@ def test_whole_worker_killed_job_redelivered_to_another_worker(deployment_factor
     w1 = d.start_worker(concurrency=1)
     with d.client(d.new_key("kill2")) as c:
         jid = submit(c, pair, config=SLOW_CONFIG).json()["id"]
-        wait_mid_run(c, jid, 1)
+        wait_mid_run(c, jid, 1, timeout=120, interval=0.05)
         group = w1.group_pids()
         w1.kill_group(signal.SIGKILL)  # the machine is gone: main process and pool children
         wait_for(lambda: not w1.group_pids(), 10, what="the killed worker's processes to go")
