@@ -6,7 +6,7 @@ OCM   := $(VENV)/bin/ocm
 SAMPLE ?= sample
 OUT   ?= out/demo
 
-.PHONY: install install-cutpursuit demo demo-cli test test-fast bench bench-speed bench-quick bench-full bench-dgcnn bench-real bench-real-quick serve clean
+.PHONY: install install-browser install-cutpursuit demo demo-cli test test-fast bench bench-speed bench-quick bench-full bench-dgcnn bench-real bench-real-quick serve clean
 
 install: $(VENV)/.installed
 
@@ -18,6 +18,11 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q --disable-pip-version-check torch==2.13.0
 	$(PY) -m pip install -q --disable-pip-version-check -e ".[service,test]"
 	touch $@
+
+# the browser tests (docs pages, the viewer) drive Debian's Chromium with Playwright: no
+# browser download, the page is rendered by SwiftShader
+install-browser: install
+	@test -x /usr/bin/chromium || { apt-get update -qq && apt-get install -y -qq chromium; }
 
 # optional: the released code's cut-pursuit solver (builds from source, about 3 minutes;
 # the 0.1.4 wheel does not import under numpy 2)
@@ -41,7 +46,7 @@ demo: install $(SAMPLE)/poses.json
 demo-cli: install $(SAMPLE)/poses.json
 	$(OCM) detect $(SAMPLE)/reference.ply $(SAMPLE)/rescan.ply --poses $(SAMPLE)/poses.json --out $(OUT)
 
-test: install install-cutpursuit
+test: install install-browser install-cutpursuit
 	$(PY) -m pytest -q
 
 test-fast: install
