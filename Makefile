@@ -65,7 +65,7 @@ bench-full: install
 	nice $(OCM) bench --suite full --format table --write bench/RESULTS.md --save-json var/bench/full.json \
 	  --out var/bench/results
 
-# the real-scan suite (pipeline/realscan.py): cases built from ../shared/data into
+# the real-scan suite (pipeline/evaluation/realscan.py): cases built from ../shared/data into
 # var/bench-cache; real-quick = 12 of its pairs. bench-real runs two shards in parallel (logs in
 # var/bench/real-K.log), merges them and writes the real section of bench/RESULTS.md
 bench-real-quick: install

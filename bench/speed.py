@@ -17,7 +17,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipeline import detect_changes  # noqa: E402
-from pipeline.synth import SynthConfig, make_pair, write_pair  # noqa: E402
+from pipeline.evaluation.synth import SynthConfig, make_pair, write_pair  # noqa: E402
 
 
 def main() -> int:

@@ -7,7 +7,9 @@
 Stages, one module each (docs/PIPELINE.md): ``io`` and ``views`` (inputs), ``render`` and
 ``detection`` with ``threshold`` (step 1), ``supervoxels`` (VCCS), ``features``
 (descriptors), ``registration`` (step 2), ``optimization`` (step 3), ``objects`` (step 4),
-``result`` (the result folder); ``pipeline`` strings them together.
+``result`` (the result folder); ``pipeline`` strings them together. How the method is
+measured (metrics, baselines, synthetic and real-scan cases, the benchmark) is apart, in
+``pipeline.evaluation``.
 """
 
 from .config import PipelineConfig, default_config_dict

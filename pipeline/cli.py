@@ -176,7 +176,7 @@ def _cmd_config(args) -> int:
 
 
 def _cmd_synth(args) -> int:
-    from .synth import SynthConfig, make_pair, write_pair
+    from .evaluation.synth import SynthConfig, make_pair, write_pair
     from pydantic import ValidationError
     kw = {}
     if args.point_cloud:
@@ -201,7 +201,7 @@ def _fmt(v) -> str:
 
 
 def _cmd_eval(args) -> int:
-    from .metrics import METRIC_NAMES, evaluate
+    from .evaluation.metrics import METRIC_NAMES, evaluate
     for d in (args.result_dir, args.truth_dir):
         if not (Path(d) / "result.json").is_file():
             raise InputError(f"eval: no result.json in {d}", "missing_file")
@@ -227,7 +227,7 @@ def _cmd_eval(args) -> int:
 
 def _cmd_bench_align(args) -> int:
     """``ocm bench --suite align``: the alignment stage on real revisits and offset pairs."""
-    from .alignbench import format_align, run_align_suite
+    from .evaluation.alignbench import format_align, run_align_suite
     log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     report = run_align_suite(detect=args.detect, log=log)
     print(format_align(report, "table" if args.format == "table" else args.format))
@@ -242,14 +242,14 @@ def _cmd_bench_align(args) -> int:
 def _cmd_bench(args) -> int:
     if args.suite == "align":
         return _cmd_bench_align(args)
-    from .bench import format_rows, results_markdown, run_suite
+    from .evaluation.bench import format_rows, results_markdown, run_suite
     from .pipeline import METHODS
     for m in args.methods or []:
         if m not in METHODS:
             raise InputError(f"bench: unknown method {m!r} (one of {', '.join(METHODS)})", "bad_config")
     log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     if args.merge or args.from_results:
-        from .bench import merge_reports, report_from_results
+        from .evaluation.bench import merge_reports, report_from_results
         reports = [json.loads(Path(p).read_text()) for p in args.merge or []]
         if args.from_results:
             reports.insert(0, report_from_results(args.suite, args.from_results, args.cache or "var/bench-cache",
@@ -270,7 +270,7 @@ def _cmd_bench(args) -> int:
     report["notes"] = list(args.note or [])
     rows = list(report["rows"])
     semi = report.get("semi_real") or {}
-    from .bench import summary_rows
+    from .evaluation.bench import summary_rows
     for c in semi.get("cases", []):
         rows += summary_rows([c], report["methods"], c["case"])
     if args.format == "markdown":
@@ -281,7 +281,7 @@ def _cmd_bench(args) -> int:
             text += "\n" + semi["note"]
     print(text)
     if args.write:   # a real suite replaces only the file's real section
-        from .bench import write_results
+        from .evaluation.bench import write_results
         write_results(args.write, report)
     if args.save_json:
         Path(args.save_json).write_text(json.dumps(report, indent=1, default=float))
@@ -289,8 +289,8 @@ def _cmd_bench(args) -> int:
 
 
 def _cmd_eval_3rscan(args) -> int:
-    from .bench import format_rows
-    from .threerscan import eval_3rscan
+    from .evaluation.bench import format_rows
+    from .evaluation.threerscan import eval_3rscan
     rescans = None
     if args.rescans:
         p = Path(args.rescans)
@@ -341,7 +341,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "global search, then robust refinement), refine (only the refinement), off")
     d.add_argument("--method", default="ours",
                    choices=["ours", "palazzolo", "taneja", "c2c", "ransac-inliers", "gt-transforms"],
-                   help="ours (default) or a baseline of the paper (see pipeline/baselines.py)")
+                   help="ours (default) or a baseline of the paper (see pipeline/evaluation/baselines.py)")
     d.add_argument("--gt-transforms", help="for --method gt-transforms: the ground-truth result.json")
     d.add_argument("--out", required=True, help="result folder: new, empty, or holding an earlier result "
                    "(which is replaced)")
@@ -371,8 +371,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--suite", choices=["quick", "full", "semi-real", "real", "real-quick", "align"], default="quick",
                    help="(default quick) quick: 6 synthetic pairs, full: 34; both add the semi-real cases; "
                    "semi-real: those alone; "
-                   "real: the real-scan suite built from ../shared/data (pipeline/realscan.py), "
-                   "real-quick: 12 of its pairs; align: the alignment stage (pipeline/alignbench.py)")
+                   "real: the real-scan suite built from ../shared/data (pipeline/evaluation/realscan.py), "
+                   "real-quick: 12 of its pairs; align: the alignment stage (pipeline/evaluation/alignbench.py)")
     b.add_argument("--methods", nargs="+", help="methods to run (default: all on the synthetic suites; "
                    "ours palazzolo taneja c2c on the real suites)")
     b.add_argument("--detect", action="store_true", help="with --suite align: also run the detection on the real "

@@ -4,7 +4,7 @@
          -> step 2 (registration) -> step 3 (optimization) -> step 4 (objects)
 
 ``method`` picks what runs after step 1: ``ours``, or one of the paper's baselines
-(``pipeline/baselines.py``). :func:`run_methods` runs several methods on one pair and
+(``pipeline/evaluation/baselines.py``). :func:`run_methods` runs several methods on one pair and
 computes each shared stage once (the benchmark).
 
 Each stage lives in its own module; this one only strings them together, times them and
@@ -387,7 +387,7 @@ class _Run:
 
     def method(self, name: str, gt_transforms=None) -> tuple[list, list[RigidTransform], dict, list[str]]:
         """(objects, transforms, match stats, stages used) of one method."""
-        from . import baselines
+        from .evaluation import baselines
         if name == "c2c":   # cloud to cloud: no rendering, no step 1
             objs = self._once("c2c", lambda: baselines.c2c_objects(self.ref, self.res))
             return objs, [], {}, ["c2c"]
@@ -515,7 +515,7 @@ def detect_changes(reference: str | Path | Scan, rescan: str | Path | Scan,
     progress : ``progress(stage, overall_fraction)``.
     rescan_to_reference : 4x4 applied to the rescan first (file or array).
     keep_stages : keep intermediate results for ``ChangeResult.write(debug=True)``.
-    method : ``ours`` (default), or a baseline of the paper (``pipeline/baselines.py``):
+    method : ``ours`` (default), or a baseline of the paper (``pipeline/evaluation/baselines.py``):
         ``palazzolo`` (step 1 only), ``taneja`` (step 1 + voxel graph cut with a colour term),
         ``ransac-inliers`` (the RANSAC inlier sets as objects), ``gt-transforms`` (ours with the
         ground-truth transforms instead of RANSAC's: the upper bound); or ``c2c``, the

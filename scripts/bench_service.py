@@ -2,7 +2,7 @@
 
     python scripts/bench_service.py [--jobs 20] [--concurrency 2] [--sample DIR]
 
-Without --sample, a small synthetic pair (pipeline.synth: 3x3 m room, one object moved and
+Without --sample, a small synthetic pair (pipeline.evaluation.synth: 3x3 m room, one object moved and
 one added, point clouds, six views) and the tests' fast config are used. Starts Redis if none answers, one
 worker with --concurrency pool processes and the API; prints one JSON line.
 """
@@ -37,7 +37,7 @@ def main(argv=None) -> int:
             sample, config = Path(args.sample), None
         else:
             sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-            from pipeline.synth import SynthConfig, make_pair, write_pair
+            from pipeline.evaluation.synth import SynthConfig, make_pair, write_pair
 
             sample, config = Path(tmp) / "pair", FAST_CONFIG
             write_pair(make_pair(1, SynthConfig(room_size=(3.0, 3.0), num_objects=2, num_moved=1, num_added=1,

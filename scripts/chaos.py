@@ -481,7 +481,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", help="write the figures here")
     args = p.parse_args(argv)
     only = args.only or ["ssrf", "hang", "stall", "fuzz", "api-kill", "redis-restart", "worker-kill"]
-    from pipeline.synth import SynthConfig, make_pair, write_pair
+    from pipeline.evaluation.synth import SynthConfig, make_pair, write_pair
 
     root = Path(tempfile.mkdtemp(prefix="ocm-chaos-"))
     rds = PrivateRedis(root)

@@ -21,11 +21,11 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.alignment import (align_scans, estimate_up, max_motion, rotation_angle_deg, rotation_onto,
                                 up_from_poses)
-from pipeline.alignbench import structure_agreement
+from pipeline.evaluation.alignbench import structure_agreement
 from pipeline.config import AlignmentConfig, PipelineConfig
 from pipeline.errors import InputError
 from pipeline.io import scan_from_arrays, transform_points, write_points_ply
-from pipeline.synth import SynthConfig, make_pair
+from pipeline.evaluation.synth import SynthConfig, make_pair
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 SCANNET = SHARED / "data" / "scannet_votenet_instances"
@@ -327,7 +327,7 @@ def test_pipeline_aligns_a_turned_rescan_and_reports_it(tmp_path):
     from pipeline import detect_changes
     from pipeline.io import load_scan
     from pipeline.pipeline import transform_scan
-    from pipeline.synth import write_pair
+    from pipeline.evaluation.synth import write_pair
     write_pair(make_pair(0, SynthConfig()), tmp_path / "pair")
     d = tmp_path / "pair"
     ref, res = load_scan(d / "reference.ply"), load_scan(d / "rescan.ply")
@@ -350,7 +350,7 @@ def test_pipeline_aligns_a_turned_rescan_and_reports_it(tmp_path):
 
 
 def test_bench_offsets_stay_within_their_bounds():
-    from pipeline.alignbench import random_offset, residual_offset
+    from pipeline.evaluation.alignbench import random_offset, residual_offset
     rng = np.random.default_rng(0)
     yaws, tilts = [], []
     for _ in range(200):
@@ -366,7 +366,7 @@ def test_bench_offsets_stay_within_their_bounds():
 
 
 def test_bench_summary_counts_successes_and_refusals():
-    from pipeline.alignbench import format_align, summary
+    from pipeline.evaluation.alignbench import format_align, summary
     trials = {"offset-real": [{"ok": True, "t_err": 0.01, "r_err": 0.1, "seconds": 1.0},
                               {"ok": False, "t_err": 0.5, "r_err": 90.0, "seconds": 3.0},
                               {"ok": False, "error": "alignment_failed", "seconds": 2.0}]}
@@ -378,7 +378,7 @@ def test_bench_summary_counts_successes_and_refusals():
 
 @pytest.mark.shared_data
 def test_bench_lists_every_pair_of_scans_of_one_room():
-    from pipeline.alignbench import revisit_pairs
+    from pipeline.evaluation.alignbench import revisit_pairs
     pairs = revisit_pairs(_need(SHARED / "data"))
     assert ("scene0000_00", "scene0000_02") in pairs and ("scene0003_01", "scene0003_02") in pairs
     assert all(a[:9] == b[:9] and a < b for a, b in pairs)

@@ -1,4 +1,4 @@
-"""Baselines (pipeline/baselines.py), the method dispatch and RANSAC's inlier indices."""
+"""Baselines (pipeline/evaluation/baselines.py), the method dispatch and RANSAC's inlier indices."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from pipeline.baselines import TanejaConfig, ransac_inlier_labels, taneja_side
+from pipeline.evaluation.baselines import TanejaConfig, ransac_inlier_labels, taneja_side
 from pipeline.errors import InputError
 from pipeline.registration import RigidTransform, dominant_transforms, iterative_ransac
 from pipeline.scan import Scan
@@ -90,9 +90,9 @@ def test_unknown_method_is_bad_input():
 
 @pytest.mark.slow
 def test_every_method_end_to_end(tmp_path):
-    from pipeline.metrics import evaluate
+    from pipeline.evaluation.metrics import evaluate
     from pipeline.pipeline import METHODS, run_methods
-    from pipeline.synth import SynthConfig, make_pair, write_pair
+    from pipeline.evaluation.synth import SynthConfig, make_pair, write_pair
     d = tmp_path / "pair"
     write_pair(make_pair(0, SynthConfig(num_views=40)), d)
     rs = run_methods(d / "reference.ply", d / "rescan.ply", list(METHODS), poses=d / "poses.json",
@@ -109,7 +109,7 @@ def test_every_method_end_to_end(tmp_path):
 
 
 def test_refine_transforms_tightens_a_rough_ransac_transform():
-    from pipeline.metrics import transform_error
+    from pipeline.evaluation.metrics import transform_error
     from pipeline.registration import refine_transforms
     rng = np.random.default_rng(3)
     # a box-shaped object's surface, moved by T; the scene around it static
@@ -165,7 +165,7 @@ def _room(*boxes, seed=0):
 
 
 def test_euclidean_clusters():
-    from pipeline.baselines import euclidean_clusters
+    from pipeline.evaluation.baselines import euclidean_clusters
     a = _box_points((0, 0, 0), (0.3, 0.3, 0.3))
     b = _box_points((1, 0, 0), (1.2, 0.2, 0.2))
     lone = np.array([[3.0, 3.0, 3.0], [3.0, 3.03, 3.0]])
@@ -175,7 +175,7 @@ def test_euclidean_clusters():
 
 
 def test_c2c_removed_and_added_by_side():
-    from pipeline.baselines import c2c_objects
+    from pipeline.evaluation.baselines import c2c_objects
     chair, box = ((0.5, 0.5, 0.0), (0.9, 0.9, 0.8)), ((2.0, 2.0, 0.0), (2.4, 2.3, 0.5))
     ref, res = _room(chair, seed=1), _room(box, seed=2)
     objs = c2c_objects(ref, res)

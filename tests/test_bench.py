@@ -1,12 +1,12 @@
-"""The benchmark's suite definitions and output formats (pipeline/bench.py); no pipeline runs."""
+"""The benchmark's suite definitions and output formats (pipeline/evaluation/bench.py); no pipeline runs."""
 
 from __future__ import annotations
 
 import json
 
-from pipeline.bench import JSON_KEYS, SCENARIOS, format_rows, full_suite, quick_suite, results_markdown
-from pipeline.metrics import EvalObject, evaluate_pair
-from pipeline.synth import SynthConfig
+from pipeline.evaluation.bench import JSON_KEYS, SCENARIOS, format_rows, full_suite, quick_suite, results_markdown
+from pipeline.evaluation.metrics import EvalObject, evaluate_pair
+from pipeline.evaluation.synth import SynthConfig
 
 
 def test_suites():
@@ -30,7 +30,7 @@ def _rows():
 
 
 def test_formats():
-    from pipeline.bench import summary_rows
+    from pipeline.evaluation.bench import summary_rows
     case = _rows()
     rows = summary_rows([case], ["ours"], "quick")
     data = json.loads(format_rows(rows, "json"))
@@ -60,7 +60,7 @@ def _case(name: str, method: str, t_err: float, desc_s: float, points: int) -> d
 
 
 def test_descriptor_comparison_merges_runs_by_pair():
-    from pipeline.bench import descriptor_rows, merge_reports, summary_rows, variant
+    from pipeline.evaluation.bench import descriptor_rows, merge_reports, summary_rows, variant
     assert variant("ours", "fpfh") == "ours" and variant("ours", "dgcnn") == "ours+dgcnn"
     fp = {"suite": "quick", "methods": ["ours"], "semi_real": None, "failed": [],
           "cases": [_case("a-1", "ours", 0.15, 1.0, 50_000), _case("b-1", "ours", 0.01, 1.0, 50_000)]}

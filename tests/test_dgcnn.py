@@ -280,7 +280,7 @@ def test_pipeline_leaves_structure_out_of_the_matching(tmp_path):
     # on a generated room the trained network labels the floor and the walls as such: with
     # skip_structure they do not enter the matching, without it they make up much of it
     from pipeline.pipeline import _Progress, _Run, _as_config
-    from pipeline.synth import SynthConfig, make_pair, write_pair
+    from pipeline.evaluation.synth import SynthConfig, make_pair, write_pair
     _need(WEIGHTS)
     write_pair(make_pair(0, SynthConfig()), tmp_path)
     shares = {}

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from pipeline import Cancelled, detect_changes
-from pipeline.metrics import score_objects
-from pipeline.synth import SynthConfig, make_pair, write_pair
+from pipeline.evaluation.metrics import score_objects
+from pipeline.evaluation.synth import SynthConfig, make_pair, write_pair
 
 pytestmark = pytest.mark.slow
 

@@ -1,4 +1,4 @@
-"""Metrics on hand-made cases with known answers (pipeline/metrics.py)."""
+"""Metrics on hand-made cases with known answers (pipeline/evaluation/metrics.py)."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from pipeline.cli import main
-from pipeline.threerscan import write_ground_truth
-from pipeline.metrics import (EvalObject, aggregate, discovery_cc, evaluate, evaluate_pair, transform_error,
+from pipeline.evaluation.threerscan import write_ground_truth
+from pipeline.evaluation.metrics import (EvalObject, aggregate, discovery_cc, evaluate, evaluate_pair, transform_error,
                               voxel_set)
 
 V = 0.1

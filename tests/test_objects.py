@@ -1,5 +1,5 @@
 """Tests of pipeline/objects.py (step 4) on hand-made point sets, and of the
-symmetry-aware transform error of pipeline/metrics.py."""
+symmetry-aware transform error of pipeline/evaluation/metrics.py."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pipeline.io import transform_points
 import pytest
 from scipy.spatial import cKDTree
 
-from pipeline.metrics import rotation_error_deg, self_symmetries, transform_error
+from pipeline.evaluation.metrics import rotation_error_deg, self_symmetries, transform_error
 from pipeline.objects import extract_objects, rotation_angle, voxel_components
 
 BOX = (0.5, 0.3, 0.4)

@@ -2,7 +2,7 @@
 
 Every test here fails without the fix it names (the figures in the comments were measured
 with and without it). A crop's rescan is the real-scan suite's simulated capture
-(:func:`pipeline.realscan.simulate_rescan`: a different sampling of the same surface, 3-8 mm
+(:func:`pipeline.evaluation.realscan.simulate_rescan`: a different sampling of the same surface, 3-8 mm
 noise, a 0.2-0.5 deg / 1-2 cm misalignment), here without holes or an unscanned part unless
 a test adds them.
 
@@ -22,7 +22,7 @@ from pipeline.config import DetectionConfig, ObjectsConfig, ViewsConfig
 from pipeline.detection import detect_initial_changes, drop_specks
 from pipeline.io import point_spacing, transform_points
 from pipeline.objects import extract_objects
-from pipeline.realscan import RescanParams, load_scannet, simulate_rescan
+from pipeline.evaluation.realscan import RescanParams, load_scannet, simulate_rescan
 from pipeline.scan import Scan
 from pipeline.views import generate_views
 
@@ -222,7 +222,7 @@ def test_step4_a_slid_real_table_takes_no_floor(crop):
     # a table slid 0.3 m along its length; where it stood the rescan shows floor, next to where
     # it now stands. The whole method: without drop_support the moved object takes floor
     # points (a slide carries floor onto floor), with it a third as many
-    from pipeline.semireal import floor_fill
+    from pipeline.evaluation.semireal import floor_fill
     pts, col, ins, nyu = crop
     table = ins == np.bincount(ins[nyu == TABLE]).argmax()
     floor_z = float(np.median(pts[nyu == 2, 2]))

@@ -1,4 +1,4 @@
-"""The real-scan suite (pipeline/realscan.py): its plan, the build-time interpenetration check,
+"""The real-scan suite (pipeline/evaluation/realscan.py): its plan, the build-time interpenetration check,
 the rescan simulation, the structure metric and the RESULTS.md section. Cases built from
 ``../shared/data`` are marked ``shared_data`` and skipped (naming the path) when it is absent."""
 
@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.bench import REAL_BEGIN, REAL_END, real_quick_suite, real_suite, write_results
+from pipeline.evaluation.bench import REAL_BEGIN, REAL_END, real_quick_suite, real_suite, write_results
 from pipeline.io import read_points_ply, transform_points
-from pipeline.metrics import EvalObject, aggregate, evaluate_pair, evaluate_structure_pair, structure_counts
-from pipeline.realscan import (SCENARIOS, InterpenetrationError, assert_no_interpenetration, misalignment,
+from pipeline.evaluation.metrics import EvalObject, aggregate, evaluate_pair, evaluate_structure_pair, structure_counts
+from pipeline.evaluation.realscan import (SCENARIOS, InterpenetrationError, assert_no_interpenetration, misalignment,
                                room_of, simulate_rescan)
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -134,7 +134,7 @@ def test_results_real_section(tmp_path):
 
 
 def test_real_suite_says_when_data_is_absent(tmp_path):
-    from pipeline.bench import run_suite
+    from pipeline.evaluation.bench import run_suite
     report = run_suite("real-quick", ["palazzolo"], cache=tmp_path / "cache", data_root=tmp_path / "nothing")
     assert report["cases"] == [] and "absent" in report["semi_real"]["note"]
     assert str(tmp_path / "nothing") in report["semi_real"]["note"]
@@ -144,7 +144,7 @@ def test_real_suite_says_when_data_is_absent(tmp_path):
 
 @pytest.mark.shared_data
 def test_build_moved_case(tmp_path):
-    from pipeline.realscan import build_case
+    from pipeline.evaluation.realscan import build_case
     root = DATA
     _need(root / "scannet_votenet_instances" / "scene0005_00_vert.npy")
     info = build_case(root, "moved", "scene0005_00", 7004, tmp_path)
@@ -167,7 +167,7 @@ def test_build_moved_case(tmp_path):
 
 @pytest.mark.shared_data
 def test_build_revisit_aligns(tmp_path):
-    from pipeline.realscan import build_case
+    from pipeline.evaluation.realscan import build_case
     _need(DATA / "scannet_votenet_instances" / "scene0000_01_vert.npy")
     info = build_case(DATA, "revisit", "scene0000_00+scene0000_01", 1, tmp_path)
     assert info["fitness_5cm"] > 0.6 and info["rmse_m"] < 0.03
@@ -179,7 +179,7 @@ def test_build_revisit_aligns(tmp_path):
 
 
 def test_xy_shift_finds_the_offset_of_two_plans():
-    from pipeline.realscan import xy_shift
+    from pipeline.evaluation.realscan import xy_shift
     rng = np.random.default_rng(0)
     # an L-shaped room's walls in plan view, the rescan 0.35 m / -0.6 m off and partly missing
     walls = np.concatenate([np.c_[rng.uniform(0, 5, 800), np.zeros(800)],
@@ -191,9 +191,9 @@ def test_xy_shift_finds_the_offset_of_two_plans():
 
 
 def test_default_methods_and_structure_folders(tmp_path):
-    from pipeline.bench import default_methods, evaluate_case
+    from pipeline.evaluation.bench import default_methods, evaluate_case
     from pipeline.io import write_points_ply
-    from pipeline.semireal import _gt_dict
+    from pipeline.evaluation.semireal import _gt_dict
     assert default_methods("real") == default_methods("real-quick") == ["ours", "palazzolo", "taneja", "c2c"]
     assert "c2c" in default_methods("full") and "gt-transforms" in default_methods("full")
     # a ground-truth folder with structure points is scored on structure (a real revisit)
@@ -212,7 +212,7 @@ def test_touching_case_touches_in_the_reference(tmp_path):
     """The reference of a touching pair (real points, no noise): the object's points come within
     0.5-2 cm of another non-floor point, never closer."""
     from scipy.spatial import cKDTree
-    from pipeline.realscan import FLOOR_NYU40, FloorModel, build_case, load_scannet
+    from pipeline.evaluation.realscan import FLOOR_NYU40, FloorModel, build_case, load_scannet
     _need(DATA / "scannet_votenet_instances" / "scene0008_00_vert.npy")
     build_case(DATA, "touching", "scene0008_00", 7039, tmp_path)
     gt = json.loads((tmp_path / "ground_truth" / "result.json").read_text())

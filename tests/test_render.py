@@ -12,7 +12,7 @@ from pipeline.config import InputConfig, ViewsConfig
 from pipeline.detection import seen_mask
 from pipeline.io import scan_from_arrays
 from pipeline.render import DepthRenderer, pixel_rays, splat_depth
-from pipeline.synth import SynthConfig, make_pair
+from pipeline.evaluation.synth import SynthConfig, make_pair
 from pipeline.views import Camera, backproject, generate_views, look_at, parse_poses, project
 
 W, H, F = 65, 49, 40.0   # odd size: the centre pixel (32, 24) lies on the optical axis

@@ -1,4 +1,4 @@
-"""Tests of the synthetic scan-pair generator (pipeline/synth.py)."""
+"""Tests of the synthetic scan-pair generator (pipeline/evaluation/synth.py)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from pipeline.synth import FLOOR_LABEL, WALL_LABELS, SynthConfig, make_pair, write_pair
+from pipeline.evaluation.synth import FLOOR_LABEL, WALL_LABELS, SynthConfig, make_pair, write_pair
 
 SEEDS = (0, 1, 2)
 
@@ -359,7 +359,7 @@ def test_config_validation():
 
 def _moved_centre_shift(o):
     """Footprint-centre displacement (m) and yaw (deg) of a moved scene object."""
-    from pipeline.synth import _rect
+    from pipeline.evaluation.synth import _rect
     c0 = _rect(o.reference_pose, *o.footprint_local())[0]
     c1 = _rect(o.rescan_pose, *o.footprint_local())[0]
     m = o.rescan_pose @ np.linalg.inv(o.reference_pose)
@@ -395,7 +395,7 @@ def test_small_moves():
 
 
 def test_touching_moved_objects():
-    from pipeline.synth import _rect, _separated
+    from pipeline.evaluation.synth import _rect, _separated
     p = make_pair(2, SynthConfig(num_moved=3, touching=True))
     moved = [o for o in p.scene_objects if o.change == "moved"]
     assert len(moved) == 3

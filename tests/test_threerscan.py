@@ -8,9 +8,9 @@ import json
 import numpy as np
 import pytest
 
-from pipeline.metrics import EvalObject, evaluate_pair
-from pipeline.synth import INTRINSICS, SynthConfig, make_pair
-from pipeline.threerscan import build_ground_truth, column_major, load_meta, select_rescans
+from pipeline.evaluation.metrics import EvalObject, evaluate_pair
+from pipeline.evaluation.synth import INTRINSICS, SynthConfig, make_pair
+from pipeline.evaluation.threerscan import build_ground_truth, column_major, load_meta, select_rescans
 
 
 def _write_scan(folder, scan, object_ids, poses=None):

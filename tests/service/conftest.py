@@ -83,8 +83,8 @@ def deployment_factory(tmp_path_factory, db_url_factory):
 
 @pytest.fixture(scope="session")
 def pair(tmp_path_factory) -> dict:
-    """A small synthetic scan pair (point clouds, one moved object) written by pipeline.synth."""
-    from pipeline.synth import SynthConfig, make_pair, write_pair
+    """A small synthetic scan pair (point clouds, one moved object) written by pipeline.evaluation.synth."""
+    from pipeline.evaluation.synth import SynthConfig, make_pair, write_pair
 
     out = tmp_path_factory.mktemp("pair")
     paths = write_pair(make_pair(1, SynthConfig(**SYNTH)), out)

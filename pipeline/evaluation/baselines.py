@@ -30,7 +30,7 @@ import maxflow
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .scan import Scan
+from ..scan import Scan
 
 
 @dataclass(frozen=True)
@@ -74,7 +74,7 @@ def c2c_objects(reference: Scan, rescan: Scan, config: C2CConfig | None = None) 
     """The c2c baseline's objects (:class:`pipeline.objects.ChangedObject`, ids 0, 1, ...): one
     ``removed`` object per reference-side cluster, one ``added`` per rescan-side cluster, score
     1 (see the module docstring)."""
-    from .objects import ChangedObject, ObjectSide
+    from ..objects import ChangedObject, ObjectSide
     config = config or C2CConfig()
     out = []
     for side, scan, other in (("reference", reference, rescan), ("rescan", rescan, reference)):

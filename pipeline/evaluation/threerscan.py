@@ -21,7 +21,7 @@ there by its ``transform``):
   0 (unlabelled) and not the rescan side of a rigid entry.
 The scene is rendered from the reference's own poses (``sequence/``), the rescan aligned
 with its ``transform``; every method runs (``pipeline.pipeline.run_methods``) and is scored
-with ``pipeline.metrics``; the table is the one of ``ocm bench``.
+with ``pipeline.evaluation.metrics``; the table is the one of ``ocm bench``.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from typing import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .errors import InputError
+from ..errors import InputError
 from .metrics import EvalObject, evaluate_pair, load_objects
 
 MESH = "mesh.refined.v2.obj"
@@ -124,7 +124,7 @@ def build_ground_truth(root: Path, ref: dict, scan: dict) -> tuple[list[EvalObje
 
 def write_ground_truth(objs: list[EvalObject], folder: Path) -> Path:
     """The ground truth as a result folder (result.json + objects/*.ply), for ``ocm eval``."""
-    from .io import write_points_ply
+    from ..io import write_points_ply
     entries = []
     for k, o in enumerate(objs):
         e = {"id": k, "change": o.change, "score": 1.0,
@@ -151,7 +151,7 @@ def eval_3rscan(root: str | Path, split: str = "validation", rescans: list[str] 
                 log: Callable[[str], None] | None = None) -> dict:
     """Run and score every selected rescan; returns {"cases": [...], "rows": [...], "skipped": [...]}."""
     from .bench import summary_rows
-    from .pipeline import METHODS, run_methods
+    from ..pipeline import METHODS, run_methods
     root = Path(root)
     methods = list(methods or METHODS)
     pairs = select_rescans(load_meta(root), split, rescans)

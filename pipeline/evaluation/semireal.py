@@ -16,7 +16,7 @@
   object found is a false positive.
 
 Each case folder (reference.ply, rescan.ply, [poses.json], ground_truth/) is built once
-under the cache and reused.
+under the cache and reused; :func:`pipeline.evaluation.bench.semi_real_cases` runs them.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ NON_OBJECT_NYU40 = (0, 1, 2, 22)
 
 def default_data_root() -> Path:
     import os
-    return Path(os.environ.get("OCM_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+    return Path(os.environ.get("OCM_SHARED_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))
 
 
 def _gt_dict(objects: list[dict]) -> dict:
@@ -52,7 +52,7 @@ def _side(path_rel: str, pts: np.ndarray) -> dict:
 def floor_fill(footprint_xy: np.ndarray, floor_z: float, spacing: float, cell: float = 0.05) -> np.ndarray:
     """(M, 3) grid points (``spacing`` m apart) on z = ``floor_z`` (m) covering the ``cell`` (m)
     cells that the (N, 2) xy footprint (m) occupies: the floor where an object stood. Shared by
-    these cases and the real-scan suite (:mod:`pipeline.realscan`)."""
+    these cases and the real-scan suite (:mod:`pipeline.evaluation.realscan`)."""
     cells = np.unique(np.floor(footprint_xy / cell).astype(np.int64), axis=0)
     n = max(1, int(round(cell / spacing)))
     offs = (np.stack(np.meshgrid(np.arange(n), np.arange(n), indexing="ij"), -1).reshape(-1, 2) + 0.5) * (cell / n)
@@ -78,7 +78,7 @@ def load_subscan(npy: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
 
 def build_3rscan_case(npy: Path, folder: Path, seed: int = 0) -> Path | None:
     """The edited sub-scan pair (see module docstring); None when no suitable objects."""
-    from .io import point_spacing
+    from ..io import point_spacing
     from .synth import _write_points_ply
     pts, col, oid, nyu = load_subscan(npy)
     floor = nyu == 2
@@ -200,40 +200,3 @@ def build_kitchen_case(root: Path, folder: Path, ranges=None, step: int = 4) -> 
     (folder / "ground_truth").mkdir(exist_ok=True)
     (folder / "ground_truth" / "result.json").write_text(json.dumps(_gt_dict([])))
     return folder
-
-
-def semi_real_cases(methods, data_root=None, cache=None, out_root=None, log=None, config=None) -> dict:
-    """Run the semi-real cases that the data allows: {"cases": [per-case dicts], "note": str}."""
-    from .bench import run_case
-    root = Path(data_root) if data_root else default_data_root()
-    cache = Path(cache or "var/bench-cache")
-    if not root.is_dir():
-        return {"cases": [], "note": f"semi-real cases skipped: {root} is absent"}
-    builders = []
-    for k in (1, 2):
-        npy = root / SUBSCANS / f"scene_{k}_data.npy"
-        builders.append((f"3rscan-scene{k}", npy.is_file(), lambda f, npy=npy: build_3rscan_case(npy, f, seed=0)))
-    builders.append(("7scenes-kitchen-nochange", (root / KITCHEN / "frames").is_dir(),
-                     lambda f: build_kitchen_case(root / KITCHEN, f)))
-    out, notes = [], []
-    for name, present, build in builders:
-        if not present:
-            notes.append(f"{name}: skipped, its data is absent under {root}")
-            continue
-        folder = cache / name
-        if not (folder / "ground_truth" / "result.json").is_file():
-            if build(folder) is None:
-                notes.append(f"{name}: skipped, the data did not give a case")
-                continue
-        try:
-            res = run_case(folder, list(methods), Path(out_root) if out_root else None, config)
-        except Exception as exc:  # reported, the others go on
-            notes.append(f"{name}: FAILED {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
-            if log:
-                log(f"[semi-real] {name}: FAILED {type(exc).__name__}: {exc}")
-            continue
-        out.append({"case": name, "scenario": name, "kind": "semi-real", "results": res})
-        if log:
-            log(f"[semi-real] {name}: " + ", ".join(
-                f"{m} disc {r['eval']['discovery']} fp {r['eval']['fp_objects']}" for m, r in res.items()))
-    return {"cases": out, "note": "; ".join(notes)}

@@ -3,7 +3,7 @@ real scans in ``../shared/data`` at run time, into the bench cache (never commit
 
 Sources (rooms): the 21 ScanNet scans of 10 rooms in ``scannet_votenet_instances/`` (50k real
 mesh vertices each, colour, instance id, NYU40 class), the two 3RScan sub-scans
-(``3rscan_sgaligner_subscans/``, loaded by :func:`pipeline.semireal.load_subscan`; their colour
+(``3rscan_sgaligner_subscans/``, loaded by :func:`pipeline.evaluation.semireal.load_subscan`; their colour
 is an instance colour) and the 7-Scenes kitchen (``7scenes_redkitchen_rgbd_tsdf_fusion/``).
 
 Semi-real scenarios (the reference is the real scan; the "after" scene is the real scan edited
@@ -28,7 +28,7 @@ shelves, dresser, box, night stand or other furniture with at least 150 points, 
 diagonal of 0.3-2.2 m and the lowest point within 12 cm of the floor below it. What stands on a
 piece (whole instances and unannotated points above it within its footprint) is carried with it
 as part of the object; a piece under part of something larger is not a candidate. Where an
-object stood, the floor is filled (:func:`pipeline.semireal.floor_fill`, in the local floor
+object stood, the floor is filled (:func:`pipeline.evaluation.semireal.floor_fill`, in the local floor
 colour, at the local floor height) where the scan had no floor point. Every placed or moved
 object is checked at build time (:func:`assert_no_interpenetration`): no other non-floor point
 of the scene within 1 cm of its points (for the touching partner: the closest gap is 0.5-2 cm),
@@ -54,7 +54,7 @@ an object's rescan side is its simulated rescan points before the misalignment.
 
 Real no-change pairs:
 
-- ``kitchen-no-change``: the 7-Scenes kitchen fused (TSDF, :func:`pipeline.semireal.fuse_frames`)
+- ``kitchen-no-change``: the 7-Scenes kitchen fused (TSDF, :func:`pipeline.evaluation.semireal.fuse_frames`)
   from two PARTLY overlapping frame ranges (frames 0-60 % and 40-100 % of the sequence), so the
   coverage differs as in a real revisit; rendered from the real poses.
 - ``revisit``: two real ScanNet scans of one room at different times (furniture really moved,
@@ -64,7 +64,7 @@ Real no-change pairs:
   scene0001_00/01 is left out: it does not align that way. These pairs are scored on structure
   only (no IoU): the share of the structure points (``ground_truth/structure_reference.ply``
   and ``structure_rescan.ply``) within 2 cm of a reported object's points
-  (:func:`pipeline.metrics.structure_counts`).
+  (:func:`pipeline.evaluation.metrics.structure_counts`).
 """
 
 from __future__ import annotations
@@ -77,7 +77,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .io import point_spacing, transform_points, write_points_ply
+from ..io import point_spacing, transform_points, write_points_ply
 from .semireal import KITCHEN, SUBSCANS, _gt_dict, _side, build_kitchen_case, floor_fill, load_subscan
 
 SCANNET = "scannet_votenet_instances"

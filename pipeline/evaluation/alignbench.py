@@ -36,10 +36,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from .alignment import align_scans, max_motion, rotation_angle_deg
-from .config import AlignmentConfig, PipelineConfig
-from .errors import InputError
-from .io import scan_from_arrays, transform_points
+from ..alignment import align_scans, max_motion, rotation_angle_deg
+from ..config import AlignmentConfig, PipelineConfig
+from ..errors import InputError
+from ..io import scan_from_arrays, transform_points
 from .semireal import default_data_root
 
 STRUCTURE = (1, 2, 22)      # NYU40 wall, floor, ceiling
@@ -167,7 +167,7 @@ def run_align_suite(data_root: str | Path | None = None, offsets: int = 2, seed:
             rms, walls = structure_agreement(ref_pts, ref_sem, res_pts, res_sem, t["matrix"])
             t.update(structure_rms_m=rms, wall_share=walls, ok=bool(rms <= RMS_MAX and walls >= WALL_MIN))
             if detect:
-                from .pipeline import detect_changes
+                from ..pipeline import detect_changes
                 r = detect_changes(scan_from_arrays(ref_pts, ref_col, None), scan_from_arrays(res_pts, res_col, None))
                 t["structure_inside"] = _structure_inside(r, ref_pts, ref_sem, res_pts, res_sem,
                                                           np.array(r.inputs["alignment"]["matrix"]))
@@ -231,9 +231,9 @@ def _detect_synthetic(case, off: np.ndarray, res_off: np.ndarray, log) -> dict:
     import tempfile
 
     from .bench import prepare_case
-    from .io import load_scan
+    from ..io import load_scan
     from .metrics import evaluate_pair, load_objects
-    from .pipeline import detect_changes, transform_scan
+    from ..pipeline import detect_changes, transform_scan
     cache = Path(os.environ.get("OCM_BENCH_CACHE", "var/bench-cache"))
     cache.mkdir(parents=True, exist_ok=True)
     folder = prepare_case(case, cache)

@@ -3,16 +3,16 @@
 
     ocm bench --suite quick|full|real|real-quick [--methods ours palazzolo ...] [--format table|json|markdown]
 
-A *case* is a named scenario with its :class:`~pipeline.synth.SynthConfig` and a seed.
-``quick`` has 6 pairs, ``full`` 34 (every scenario of :mod:`pipeline.synth`). Each pair is generated
+A *case* is a named scenario with its :class:`~pipeline.evaluation.synth.SynthConfig` and a seed.
+``quick`` has 6 pairs, ``full`` 34 (every scenario of :mod:`pipeline.evaluation.synth`). Each pair is generated
 into a cache folder once, all methods run on it through
 :func:`pipeline.pipeline.run_methods` (shared stages computed once; each method's
 ``seconds`` are the stages it needs, as if run alone), and each result is scored with
-:func:`pipeline.metrics.evaluate_pair`. Suite figures are :func:`pipeline.metrics.aggregate`
+:func:`pipeline.evaluation.metrics.evaluate_pair`. Suite figures are :func:`pipeline.evaluation.metrics.aggregate`
 over the pairs (object sides pooled; discovery_cc, recall, precision averaged per pair).
 
 ``real`` (and its 12-pair subset ``real-quick``) are the real-scan cases of
-:mod:`pipeline.realscan`, built from ``../shared/data`` into the same cache at run time; when
+:mod:`pipeline.evaluation.realscan`, built from ``../shared/data`` into the same cache at run time; when
 the data is absent they are skipped and the report says so.
 """
 
@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Callable
 
 from .metrics import aggregate, load_objects
-from .pipeline import DEFAULT_METHODS, METHODS
+from ..pipeline import DEFAULT_METHODS, METHODS
 
 BENCH_VIEWS = 48       # poses per synthetic pair (the synth default is 80): a bench pair in about a minute
 
@@ -89,7 +89,7 @@ def quick_suite() -> list[Case]:
 
 
 def real_suite() -> list[Case]:
-    """The real-scan suite (:func:`pipeline.realscan.suite_plan`)."""
+    """The real-scan suite (:func:`pipeline.evaluation.realscan.suite_plan`)."""
     from .realscan import suite_plan
     return [Case(scen, seed, {"room": room}, "real") for scen, room, seed in suite_plan()]
 
@@ -106,8 +106,8 @@ SUITES: dict[str, Callable[[], list[Case]]] = {"quick": quick_suite, "full": ful
 
 
 def prepare_real_case(case: Case, cache: Path, data_root: str | Path | None = None) -> Path:
-    """A real-scan case's folder, built once from the shared data (:func:`pipeline.realscan.build_case`);
-    raises :class:`pipeline.realscan.DataAbsent` / ``BuildError``."""
+    """A real-scan case's folder, built once from the shared data (:func:`pipeline.evaluation.realscan.build_case`);
+    raises :class:`pipeline.evaluation.realscan.DataAbsent` / ``BuildError``."""
     import shutil
     from .realscan import build_case, build_version
     from .semireal import default_data_root
@@ -144,7 +144,7 @@ def prepare_case(case: Case, cache: Path, data_root: str | Path | None = None) -
 
 def run_case(folder: Path, methods: list[str], out_root: Path | None = None, config=None) -> dict[str, dict]:
     """All methods on one prepared pair folder: method -> {"eval": evaluate_pair result, "seconds"}."""
-    from .pipeline import run_methods
+    from ..pipeline import run_methods
     poses = folder / "poses.json"
     gt = folder / "ground_truth"
     results = run_methods(folder / "reference.ply", folder / "rescan.ply", methods,
@@ -167,8 +167,8 @@ def run_case(folder: Path, methods: list[str], out_root: Path | None = None, con
 
 def evaluate_case(pred: list, gt_dir: Path) -> dict:
     """The evaluation of predicted objects against a case's ground_truth folder: on structure
-    (:func:`pipeline.metrics.evaluate_structure_pair`) when it holds ``structure_reference.ply``
-    (a real revisit without change labels), else :func:`pipeline.metrics.evaluate_pair`."""
+    (:func:`pipeline.evaluation.metrics.evaluate_structure_pair`) when it holds ``structure_reference.ply``
+    (a real revisit without change labels), else :func:`pipeline.evaluation.metrics.evaluate_pair`."""
     from .metrics import evaluate_against
     return evaluate_against(pred, gt_dir)
 
@@ -179,6 +179,44 @@ def descriptor_cost(timings_s: dict, inputs: dict) -> dict:
     if not d or "descriptors" not in timings_s:
         return {}
     return {"descriptor_seconds": float(timings_s["descriptors"]), "described_points": int(d["points"])}
+
+
+def semi_real_cases(methods, data_root=None, cache=None, out_root=None, log=None, config=None) -> dict:
+    """Run the semi-real cases (:mod:`pipeline.evaluation.semireal`) that the data allows:
+    {"cases": [per-case dicts], "note": str}."""
+    from .semireal import KITCHEN, SUBSCANS, build_3rscan_case, build_kitchen_case, default_data_root
+    root = Path(data_root) if data_root else default_data_root()
+    cache = Path(cache or "var/bench-cache")
+    if not root.is_dir():
+        return {"cases": [], "note": f"semi-real cases skipped: {root} is absent"}
+    builders = []
+    for k in (1, 2):
+        npy = root / SUBSCANS / f"scene_{k}_data.npy"
+        builders.append((f"3rscan-scene{k}", npy.is_file(), lambda f, npy=npy: build_3rscan_case(npy, f, seed=0)))
+    builders.append(("7scenes-kitchen-nochange", (root / KITCHEN / "frames").is_dir(),
+                     lambda f: build_kitchen_case(root / KITCHEN, f)))
+    out, notes = [], []
+    for name, present, build in builders:
+        if not present:
+            notes.append(f"{name}: skipped, its data is absent under {root}")
+            continue
+        folder = cache / name
+        if not (folder / "ground_truth" / "result.json").is_file():
+            if build(folder) is None:
+                notes.append(f"{name}: skipped, the data did not give a case")
+                continue
+        try:
+            res = run_case(folder, list(methods), Path(out_root) if out_root else None, config)
+        except Exception as exc:  # reported, the others go on
+            notes.append(f"{name}: FAILED {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
+            if log:
+                log(f"[semi-real] {name}: FAILED {type(exc).__name__}: {exc}")
+            continue
+        out.append({"case": name, "scenario": name, "kind": "semi-real", "results": res})
+        if log:
+            log(f"[semi-real] {name}: " + ", ".join(
+                f"{m} disc {r['eval']['discovery']} fp {r['eval']['fp_objects']}" for m, r in res.items()))
+    return {"cases": out, "note": "; ".join(notes)}
 
 
 def default_methods(suite: str) -> list[str]:
@@ -198,7 +236,7 @@ def run_suite(suite: str, methods: list[str] | None = None, cache: str | Path | 
     ``config`` (a :class:`~pipeline.config.PipelineConfig`, dict or path; None = defaults) is used
     for every pair, e.g. ``{"descriptor": {"name": "dgcnn"}}`` for the descriptor comparison.
     """
-    from .pipeline import _as_config
+    from ..pipeline import _as_config
     cfg = _as_config(config)
     methods = list(methods or default_methods(suite))
     cache = Path(cache or os.environ.get("OCM_BENCH_CACHE", "var/bench-cache"))
@@ -237,7 +275,6 @@ def run_suite(suite: str, methods: list[str] | None = None, cache: str | Path | 
         semi = {"cases": [], "note": f"real-scan cases skipped ({len(absent)} of {len(cases)}): the shared data is "
                                      f"absent: {'; '.join(sorted(set(absent)))}"}
     elif semi_real and not suite.startswith("real"):   # the real suites hold their own semi-real cases
-        from .semireal import semi_real_cases
         semi = semi_real_cases(methods, data_root, cache, out_root, log, cfg)
         for c in semi.get("cases", []):
             c["results"] = _label(c["results"], cfg.descriptor.name)
@@ -374,7 +411,7 @@ def real_section(report: dict) -> str:
              "merged)",
              *[f"- {line}" for line in report.get("notes", [])], "",
              "Cases are built from the real scans in `../shared/data` (ScanNet, 3RScan, 7-Scenes) at run time, "
-             "as `pipeline/realscan.py` describes: furniture moved / turned / slid / removed / added by its "
+             "as `pipeline/evaluation/realscan.py` describes: furniture moved / turned / slid / removed / added by its "
              "instance labels, the floor filled where it stood, and the rescan a new resampling of the surface "
              "with 3-8 mm noise, holes, 10-25 % unscanned and a 0.2-0.5 deg / 1-2 cm misalignment (the ground "
              "truth is without it). `kitchen-no-change` is a real TSDF-fused revisit of one kitchen (partly "
@@ -430,7 +467,7 @@ def results_markdown(report: dict) -> str:
              f"{', '.join(report['methods'])}",
              "- command: `ocm bench --suite " + report["suite"] + " --format markdown`",
              *[f"- {line}" for line in report.get("notes", [])], "",
-             "Metric names (docs in `pipeline/metrics.py`): mIoU = mean best IoU per ground-truth object side "
+             "Metric names (docs in `pipeline/evaluation/metrics.py`): mIoU = mean best IoU per ground-truth object side "
              "(0.1 m voxels); disc = share of sides with IoU > 0.2; disc_cc = the paper's protocol (components "
              "of all ground-truth voxels vs components of all predicted voxels; what the authors' code prints "
              "as \"Mean IoU\"); recall / prec = voxel recall / precision per pair, averaged; acc/comp = point "

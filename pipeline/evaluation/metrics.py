@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .io import read_points_ply, transform_points
+from ..io import read_points_ply, transform_points
 
 
 def voxel_set(points: np.ndarray, voxel: float) -> set:
@@ -198,7 +198,7 @@ def key_components(keys: np.ndarray) -> np.ndarray:
     """(M,) 26-connected component id of each voxel key."""
     if len(keys) == 0:
         return np.zeros(0, dtype=np.int64)
-    from .objects import voxel_components
+    from ..objects import voxel_components
     # voxel_components floors points / voxel: voxel centres at unit voxel give the keys back
     return voxel_components(keys.astype(np.float64) + 0.5, 1.0)
 
