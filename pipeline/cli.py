@@ -28,7 +28,10 @@ EXIT_CODES = "exit codes: 0 done, 2 bad input (one line on stderr naming the pro
 DETECT_EPILOG = f"""\
 units: metres (coordinates, transforms, the scene at most 1 km across); z up for generated viewpoints
 scans: triangle meshes (PLY, OBJ, GLB/glTF, OFF) or point clouds (PLY without faces, PCD,
-       XYZ/TXT with 3 or 6 columns, NPY of shape N x 3 or N x 6); colour used where present
+       XYZ/TXT with 3 or 6 columns, NPY of shape N x 3 or N x 6, E57: its scans merged by their
+       poses unless --e57-scan N, LAS/LAZ); colour used where present; or a folder of RGB-D
+       frames (7-Scenes, 3RScan or the generic layout of the README), fused by TSDF
+       (config input.rgbd), whose frames' poses then serve as the views
 poses: JSON {{"intrinsics": {{...}}, "convention": "opencv"|"opengl", "frames": [{{"camera_to_world": 4x4}}]}}
        (row-major camera-to-world) or a 3RScan scene folder
 progress: on a terminal a progress bar, otherwise one line per stage ("render 10%"), on stderr
@@ -148,6 +151,8 @@ def _cmd_detect(args) -> int:
         overrides["optimization.method"] = args.optimizer
     if args.align:
         overrides["alignment.mode"] = args.align
+    if args.e57_scan is not None:
+        overrides["input.e57_scan"] = args.e57_scan
     cfg = _load_config(args.config, overrides)
     from .pipeline import detect_changes
     progress, close = _progress_printer(args.quiet)
@@ -325,8 +330,13 @@ def build_parser() -> argparse.ArgumentParser:
                        "reference scan and a rescan of one scene, and write them to the --out folder "
                        "(result.json, objects/, changes.ply; see the README).",
                        epilog=DETECT_EPILOG)
-    d.add_argument("reference", help="reference scan, metres (mesh or point cloud; formats below)")
-    d.add_argument("rescan", help="rescan of the same scene, metres (mesh or point cloud)")
+    d.add_argument("reference", help="reference scan, metres (mesh or point cloud file, or an RGB-D frame "
+                   "folder; formats below)")
+    d.add_argument("rescan", help="rescan of the same scene, metres (mesh or point cloud file, or an RGB-D "
+                   "frame folder)")
+    d.add_argument("--e57-scan", type=int, metavar="N", help="an E57 input with several scans: take scan N "
+                   "(0-based) alone, in the file's frame (override input.e57_scan; default: all scans merged, "
+                   "each placed by its pose)")
     d.add_argument("--poses", help="camera poses: a poses JSON or a 3RScan scene folder (default: viewpoints "
                    "generated over the scene)")
     d.add_argument("--rescan-to-reference", help="4x4 rescan-to-reference transform, row-major, translation in "

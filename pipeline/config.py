@@ -20,6 +20,27 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
 
+class RGBDConfig(_Strict):
+    """An RGB-D frame folder (colour, depth, pose per frame, intrinsics) fused into a mesh by TSDF
+    (``pipeline/rgbd.py``, Open3D's ``UniformTSDFVolume``). Defaults suit room scans from
+    Kinect-class sensors (ours)."""
+
+    voxel_size: float = Field(0.02, gt=0, description="TSDF voxel (m); grown when the scene's bounding cube "
+                              "would need more than max_resolution voxels a side (result.json inputs gives the one used).")
+    sdf_trunc: float = Field(0.08, gt=0, description="TSDF truncation distance (m), about 4 voxels.")
+    depth_scale: float | None = Field(
+        None, gt=0, description="Depth image units per metre; None: the layout's (7-Scenes 1000, 3RScan's "
+        "m_depthShift, the generic layout's intrinsics.json depth_scale, else 1000: millimetres).")
+    depth_trunc: float = Field(4.0, gt=0, description="Depth beyond this (m) is not fused (far readings are noisy; "
+                               "7-Scenes' invalid 65535 mm lies beyond it).")
+    frame_step: int = Field(1, ge=1, description="Fuse every n-th frame.")
+    max_frames: int = Field(2000, ge=1, description="Refuse a folder with more frames than this (after frame_step).")
+    max_resolution: int = Field(256, ge=16, description="At most this many voxels along each side of the TSDF cube "
+                                "(memory grows with its cube: 256 is about 0.5 GB).")
+    max_views: int = Field(100, ge=1, description="At most this many of the fused frames (evenly spaced) serve as "
+                           "the views of step 1.")
+
+
 class InputConfig(_Strict):
     """How scans become point sets for the 3D stages."""
 
@@ -28,6 +49,10 @@ class InputConfig(_Strict):
         "and the voxel size a denser point cloud is thinned to (ours).")
     max_points: int = Field(
         2_000_000, gt=100, description="Refuse scans whose working point set would exceed this.")
+    e57_scan: int | None = Field(
+        None, ge=0, description="An E57 file with several scans: None merges them all, each placed by its pose; "
+        "N takes scan N alone (0-based), in the file's frame.")
+    rgbd: RGBDConfig = RGBDConfig()
 
 
 class AlignmentConfig(_Strict):

@@ -1,7 +1,9 @@
 """Reading scans and transforms, writing point files.
 
 Scans: triangle meshes (PLY, OBJ, GLB/glTF, OFF) and point clouds (PLY without faces,
-PCD, XYZ/TXT, NPY of shape N x 3 or N x 6), colour where present, metres. A mesh's
+PCD, XYZ/TXT, NPY of shape N x 3 or N x 6, E57 with one or several scans, LAS/LAZ), colour
+where present, metres; or a folder of RGB-D frames (``pipeline/rgbd.py``), fused by TSDF into
+a mesh whose cameras serve as the views. A mesh's
 working points are an area-weighted random sample of its surface at
 ``InputConfig.sample_spacing`` (seeded: the same file gives the same points); a point
 cloud denser than that spacing is thinned on a voxel grid of that size.
@@ -13,6 +15,7 @@ names the file and the problem in one line.
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -26,24 +29,32 @@ from .scan import Scan
 o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
 
 MESH_SUFFIXES = {".ply", ".obj", ".glb", ".gltf", ".off"}
-CLOUD_SUFFIXES = {".pcd", ".xyz", ".txt", ".npy"}
+CLOUD_SUFFIXES = {".pcd", ".xyz", ".txt", ".npy", ".e57", ".las", ".laz"}
 MIN_POINTS = 100
 MAX_EXTENT_M = 1000.0
 
 
 def load_scan(path: str | Path, config: InputConfig | None = None, role: str = "scan") -> Scan:
-    """Read a mesh or point cloud file into a :class:`~pipeline.scan.Scan`.
+    """Read a mesh or point cloud file, or an RGB-D frame folder, into a :class:`~pipeline.scan.Scan`.
 
     Parameters
     ----------
-    path : file path; the format is taken from the suffix.
-    config : sampling settings (``sample_spacing`` in m, ``max_points``).
+    path : file path, the format taken from the suffix; or a folder of RGB-D frames
+        (:func:`pipeline.rgbd.load_rgbd_folder`, layout recognised by its file names).
+    config : sampling settings (``sample_spacing`` in m, ``max_points``), the E57 scan to take
+        (``e57_scan``) and the TSDF fusion of RGB-D folders (``rgbd``).
     role : word used in error messages ("reference", "rescan").
+
+    The scan's ``source`` says what the reader did (``format``, and for E57 the scans merged
+    or chosen and the points read, for LAS/LAZ the version, point format, scale and offset).
     """
     config = config or InputConfig()
     path = Path(path)
     if not path.exists():
         raise InputError(f"{role}: file not found: {path}", "missing_file")
+    if path.is_dir():
+        from .rgbd import load_rgbd_folder
+        return load_rgbd_folder(path, config, role=f"{role} {path.name}")
     if not path.is_file():
         raise InputError(f"{role}: not a file: {path}", "missing_file")
     suffix = path.suffix.lower()
@@ -52,8 +63,13 @@ def load_scan(path: str | Path, config: InputConfig | None = None, role: str = "
                          f"(expected one of {', '.join(sorted(MESH_SUFFIXES | CLOUD_SUFFIXES))})",
                          "unknown_format")
     _check_content(path, suffix, role)
+    source = {"format": suffix[1:]}
     try:
-        if suffix == ".ply":
+        if suffix == ".e57":
+            vertices, colors, triangles, source = _read_e57(path, config.e57_scan)
+        elif suffix in (".las", ".laz"):
+            vertices, colors, triangles, source = _read_las(path)
+        elif suffix == ".ply":
             vertices, colors, triangles = _read_ply(path)
         elif suffix in {".obj", ".glb", ".gltf", ".off"}:
             vertices, colors, triangles = _read_o3d_mesh(path)
@@ -68,7 +84,8 @@ def load_scan(path: str | Path, config: InputConfig | None = None, role: str = "
     except Exception as exc:  # the reader's own message is the useful part
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise InputError(f"{role}: cannot read {path.name}: {first}", "unreadable_file") from None
-    return scan_from_arrays(vertices, colors, triangles, config, role=f"{role} {path.name}")
+    scan = scan_from_arrays(vertices, colors, triangles, config, role=f"{role} {path.name}")
+    return replace(scan, source=source)
 
 
 def scan_from_arrays(vertices: np.ndarray, colors: np.ndarray | None, triangles: np.ndarray | None,
@@ -166,8 +183,10 @@ def point_spacing(points: np.ndarray) -> float:
 # what a file that is no scan often is, by its first bytes
 SIGNATURES = {b"\x89PNG": "a PNG image", b"\xff\xd8\xff": "a JPEG image", b"GIF8": "a GIF image",
               b"%PDF": "a PDF document", b"PK\x03\x04": "a zip archive", b"\x1f\x8b": "a gzip file",
-              b"\x93NUMPY": "a NumPy .npy array", b"glTF": "a binary glTF (.glb)", b"ply": "a PLY file"}
-EXPECTED_START = {".ply": b"ply", ".npy": b"\x93NUMPY", ".glb": b"glTF"}
+              b"\x93NUMPY": "a NumPy .npy array", b"glTF": "a binary glTF (.glb)", b"ply": "a PLY file",
+              b"ASTM-E57": "an E57 file", b"LASF": "a LAS/LAZ file"}
+EXPECTED_START = {".ply": b"ply", ".npy": b"\x93NUMPY", ".glb": b"glTF", ".e57": b"ASTM-E57", ".las": b"LASF",
+                  ".laz": b"LASF"}
 
 
 def _check_content(path: Path, suffix: str, role: str) -> None:
@@ -195,6 +214,92 @@ def _colors_from_fields(data, names) -> np.ndarray | None:
             c = np.stack([np.asarray(data[t], dtype=np.float64) for t in trio], axis=1)
             return c / 255.0 if c.max(initial=0) > 1.0 else c
     return None
+
+
+def _read_e57(path: Path, choose: int | None):
+    """E57 (ASTM E2807) with pye57: every scan's points (cartesian, or spherical converted), each
+    placed in the file's frame by its pose (rotation quaternion and translation), invalid points
+    dropped; all scans merged (``choose`` None) or scan ``choose`` alone. Returns vertices (N, 3) m,
+    colours (N, 3) in [0, 1] by each scan's colorLimits (or None unless every scan has colour),
+    no triangles, and the source record."""
+    import pye57
+    try:
+        e57 = pye57.E57(str(path))
+    except Exception as exc:
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InputError(f"{path.name}: not a readable E57 file ({msg})", "unreadable_file") from None
+    try:
+        n = e57.scan_count
+        if n == 0:
+            raise InputError(f"{path.name}: E57 without points (it holds no scan)", "empty_geometry")
+        if choose is not None and choose >= n:
+            raise InputError(f"{path.name}: E57 scan {choose} asked (input.e57_scan / --e57-scan) but the file holds "
+                             f"{n} scan(s), 0..{n - 1}", "bad_config")
+        which = list(range(n)) if choose is None else [choose]
+        parts, cols, counts = [], [], []
+        for i in which:
+            header = e57.get_header(i)
+            fields = set(header.point_fields)
+            has_color = {"colorRed", "colorGreen", "colorBlue"} <= fields
+            data = e57.read_scan(i, colors=has_color, ignore_missing_fields=True, transform=True)
+            xyz = np.stack([np.asarray(data[k], dtype=np.float64) for k in ("cartesianX", "cartesianY", "cartesianZ")],
+                           axis=1)
+            parts.append(xyz)
+            counts.append(len(xyz))
+            if has_color:
+                c = np.stack([np.asarray(data[k], dtype=np.float64) for k in ("colorRed", "colorGreen", "colorBlue")],
+                             axis=1)
+                lo, hi = np.zeros(3), np.full(3, 255.0 if c.max(initial=0) <= 255 else 65535.0)
+                try:
+                    limits = header["colorLimits"]
+                    lo = np.array([limits[f"color{k}Minimum"].value() for k in ("Red", "Green", "Blue")], float)
+                    hi = np.array([limits[f"color{k}Maximum"].value() for k in ("Red", "Green", "Blue")], float)
+                except Exception:   # no colorLimits: 8 bit unless the values say otherwise
+                    pass
+                cols.append((c - lo) / np.maximum(hi - lo, 1e-12))
+            else:
+                cols.append(None)
+    finally:
+        e57.close()
+    vertices = np.concatenate(parts) if parts else np.zeros((0, 3))
+    if len(vertices) == 0:
+        raise InputError(f"{path.name}: E57 without points (its {len(which)} scan(s) hold no valid point)",
+                         "empty_geometry")
+    colors = np.concatenate(cols) if all(c is not None for c in cols) else None
+    source = {"format": "e57", "scans": n, "points_read": int(len(vertices)), "points_per_scan": counts}
+    if choose is None:
+        source["scans_merged"] = which
+    else:
+        source["scan_chosen"] = choose
+    return vertices, colors, None, source
+
+
+def _read_las(path: Path):
+    """LAS 1.0-1.4 / LAZ (laspy, LAZ decompressed by lazrs): coordinates X * scale + offset per
+    axis from the header (float64, metres expected), colour from the red/green/blue fields of the
+    point formats that have them, 16 bit by the specification (divided by 65535; files whose
+    values stay within 0-255, written 8 bit as some tools do, divided by 255). Returns vertices
+    (N, 3), colours (N, 3) in [0, 1] or None, no triangles, and the source record."""
+    import laspy
+    try:
+        las = laspy.read(str(path))
+    except Exception as exc:
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InputError(f"{path.name}: not a readable LAS/LAZ file ({msg})", "unreadable_file") from None
+    h = las.header
+    if len(las.points) == 0:
+        raise InputError(f"{path.name}: LAS without points (the header says {h.point_count})", "empty_geometry")
+    vertices = np.stack([np.asarray(las.x, dtype=np.float64), np.asarray(las.y, dtype=np.float64),
+                         np.asarray(las.z, dtype=np.float64)], axis=1)
+    names = set(las.point_format.dimension_names)
+    colors = None
+    if {"red", "green", "blue"} <= names:
+        c = np.stack([np.asarray(las[k], dtype=np.float64) for k in ("red", "green", "blue")], axis=1)
+        colors = c / (255.0 if c.max(initial=0) <= 255 else 65535.0)
+    source = {"format": "laz" if h.are_points_compressed else "las", "version": f"{h.version.major}.{h.version.minor}",
+              "point_format": int(las.point_format.id), "points_read": int(len(vertices)),
+              "scale": [float(v) for v in h.scales], "offset": [float(v) for v in h.offsets]}
+    return vertices, colors, None, source
 
 
 def _read_ply(path: Path):
@@ -270,6 +375,28 @@ def _read_text(path: Path):
     if arr.size == 0:
         raise InputError(f"{path.name}: empty geometry (no points)", "empty_geometry")
     return _split_columns(arr, path.name)
+
+
+class FrameViews(list):
+    """Cameras of the RGB-D frames a scan was fused from; ``source`` says whose (result.json
+    ``inputs.poses``: ``reference_frames`` or ``rescan_frames``)."""
+
+    def __init__(self, cameras, source: str):
+        super().__init__(cameras)
+        self.source = source
+
+
+def frame_views(reference: Scan, rescan: Scan, rescan_to_reference: np.ndarray) -> FrameViews | None:
+    """The views of a pair with an RGB-D folder among its inputs: the reference's frames (in its
+    frame already), else the rescan's carried into the reference's frame by ``rescan_to_reference``
+    (4x4, what the alignment applied); None when neither scan came from frames."""
+    if reference.cameras:
+        return FrameViews(reference.cameras, "reference_frames")
+    if rescan.cameras:
+        m = np.asarray(rescan_to_reference, dtype=np.float64)
+        return FrameViews([replace(c, camera_to_world=m @ c.camera_to_world) for c in rescan.cameras],
+                          "rescan_frames")
+    return None
 
 
 def load_transform(path: str | Path) -> np.ndarray:

@@ -28,7 +28,7 @@ from .config import PipelineConfig
 from .detection import detect_initial_changes, render_depths
 from .errors import InputError
 from .features import get_descriptor
-from .io import load_scan, load_transform, thin_points, transform_points
+from .io import frame_views, load_scan, load_transform, thin_points, transform_points
 from .objects import ChangedObject, extract_objects
 from .optimization import SideGraph, optimize
 from .registration import RigidTransform, dominant_transforms
@@ -232,6 +232,8 @@ class _Run:
         self.stage_time["alignment"] = t1 - ta
         prog.stage("views")
         cams = None
+        if poses is None:   # an RGB-D folder's frames are the views (io.frame_views)
+            poses = frame_views(self.ref, res, self.rescan_to_reference)
         if poses is not None:
             cams = poses if isinstance(poses, list) else load_poses(poses)
             cams = [c.scaled(cfg.views.render_scale) for c in cams]
@@ -252,7 +254,7 @@ class _Run:
             self.pose_source = "generated"
         else:
             self.cameras = cams
-            self.pose_source = "given"
+            self.pose_source = getattr(poses, "source", "given")
         self.stage_time["views"] = time.perf_counter() - t1
         self._cache: dict = {}
         self._nested: list[float] = []
@@ -460,8 +462,8 @@ def run_methods(reference: str | Path | Scan, rescan: str | Path | Scan, methods
             stage = key.split(":")[0]
             timings[stage] = timings.get(stage, 0.0) + run.stage_time.get(key, 0.0)
         timings["total"] = sum(timings.values())
-        inputs = {"reference": {"kind": ref.kind, "points": ref.num_points},
-                  "rescan": {"kind": res.kind, "points": res.num_points},
+        inputs = {"reference": {"kind": ref.kind, "points": ref.num_points, **(ref.source or {})},
+                  "rescan": {"kind": res.kind, "points": res.num_points, **(res.source or {})},
                   "alignment": {**run.alignment.to_dict(), "matrix": np.round(run.rescan_to_reference, 6).tolist(),
                                 "given_transform": run.given_transform},
                   "up": {**run.up.to_dict(), "turned_to_z_up": turned},

@@ -23,6 +23,10 @@ class Scan:
     kind : "mesh" or "points".
     spacing : float
         Typical distance (m) between neighbouring working points.
+    source : what the reader did, for result.json ``inputs`` (``format``; for E57 the scans
+        merged or chosen, for an RGB-D folder the layout, frames and TSDF voxel...), or None.
+    cameras : for a scan fused from RGB-D frames, their cameras (:class:`pipeline.views.Camera`,
+        in the scan's own frame, OpenCV convention), which serve as the views; else None.
     """
 
     points: np.ndarray
@@ -32,6 +36,8 @@ class Scan:
     triangles: np.ndarray | None
     kind: Literal["mesh", "points"]
     spacing: float
+    source: dict | None = None
+    cameras: tuple | None = None
 
     @property
     def num_points(self) -> int:

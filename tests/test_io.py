@@ -258,7 +258,7 @@ def _code(path, config=None):
 
 def test_missing_file(tmp_path):
     assert _code(tmp_path / "nope.ply") == "missing_file"
-    assert _code(tmp_path) == "missing_file"          # a folder is not a file
+    assert _code(tmp_path) == "bad_rgbd"   # a folder is read as RGB-D frames: an empty one holds none
 
 
 def test_unknown_suffix(tmp_path):
