@@ -46,8 +46,18 @@ BOUNDS: dict[tuple[str, str], tuple[float | None, float | None]] = {
     ("alignment", "voxel"): (0.005, None),
     ("alignment", "fpfh_voxel"): (0.01, None),
     ("alignment", "correlation_cell"): (0.02, None),
+    ("input", "rgbd.voxel_size"): (0.005, None),
+    ("input", "rgbd.max_resolution"): (None, 384),   # 384^3 voxels of 32 bytes: 1.8 GB
+    ("input", "rgbd.max_frames"): (None, 5000),
+    ("input", "rgbd.max_views"): (None, 1000),
 }
 MAX_LIST = {("views", "pitch_deg"): 16}
+# a zip of an RGB-D frame folder (service/archives.py): what its entries may be
+ARCHIVE_MAX_FILES = 20_000            # entries (7-Scenes: 3 files a frame)
+ARCHIVE_MAX_UNPACKED_BYTES = 8 << 30  # all entries unpacked, declared and as they come out
+ARCHIVE_MAX_RATIO = 100.0             # unpacked / packed, of the whole and of any entry over 1 MiB (a zip bomb)
+ARCHIVE_MAX_DEPTH = 8                 # folders deep
+ARCHIVE_MAX_NAME = 255                # characters of one path part
 # paths on the worker's machine are the operator's business (OCM_DGCNN_WEIGHTS), never a client's
 OPERATOR_ONLY = {("descriptor", "dgcnn_weights")}
 
@@ -56,13 +66,15 @@ def violations(config: PipelineConfig, given: dict) -> list[dict]:
     """What is out of bounds, as [{"loc": [section, field], "msg": ...}] (empty when all is well)."""
     out = []
     for (sec, name), (lo, hi) in BOUNDS.items():
-        value = getattr(getattr(config, sec), name)
+        value = getattr(config, sec)
+        for part in name.split("."):   # a nested model: input.rgbd.voxel_size
+            value = getattr(value, part)
         if not isinstance(value, (int, float)) or isinstance(value, bool):
             continue  # None, 'auto'
         if hi is not None and value > hi:
-            out.append({"loc": [sec, name], "msg": f"at most {hi:g} on this service (got {value:g})"})
+            out.append({"loc": [sec, *name.split(".")], "msg": f"at most {hi:g} on this service (got {value:g})"})
         if lo is not None and value < lo:
-            out.append({"loc": [sec, name], "msg": f"at least {lo:g} on this service (got {value:g})"})
+            out.append({"loc": [sec, *name.split(".")], "msg": f"at least {lo:g} on this service (got {value:g})"})
     vr = config.supervoxels.voxel_resolution
     if isinstance(vr, (int, float)) and vr < 0.002:
         out.append({"loc": ["supervoxels", "voxel_resolution"], "msg": f"at least 0.002 on this service (got {vr:g})"})

@@ -31,7 +31,8 @@ class Summary(BaseModel):
 
 
 class InputFile(BaseModel):
-    kind: str = Field(description="Format sniffed from the first bytes (ply, obj, glb, off, pcd, xyz, npy, json).")
+    kind: str = Field(description="Format sniffed from the first bytes (ply, obj, glb, off, pcd, xyz, npy, e57, las, "
+                      "laz, json), or rgbd for a zip of an RGB-D frame folder (size and sha256 are the zip's).")
     size: int
     sha256: str
 
@@ -90,7 +91,9 @@ class Health(BaseModel):
 class JobForm(BaseModel):
     """The multipart form of POST /v1/jobs (documented; parsed as a stream)."""
 
-    reference: bytes = Field(description="Reference scan (PLY, OBJ, GLB, OFF, PCD, XYZ or NPY).",
+    reference: bytes = Field(description="Reference scan (PLY, OBJ, GLB, OFF, PCD, XYZ, NPY, E57, LAS or LAZ), or a zip "
+                             "of an RGB-D frame folder (checked before the job exists: 413 archive_too_large, "
+                             "422 bad_archive / bad_rgbd).",
                              json_schema_extra={"format": "binary"})
     rescan: bytes = Field(description="Rescan (same formats).", json_schema_extra={"format": "binary"})
     poses: bytes | None = Field(None, description="The pipeline's poses JSON.", json_schema_extra={"format": "binary"})

@@ -1,8 +1,9 @@
-"""What a file is, from its first bytes (never from its name): geometry formats and JSON.
+"""What a file is, from its first bytes (never from its name): geometry formats, zip archives and JSON.
 
 Formats with a binary body are recognised by their signature and header, so their binary data
-may follow (binary PLY, binary and binary_compressed PCD, GLB, NPY, binary OFF); the text-only
-formats (OBJ, XYZ, JSON) must be text: UTF-8 without NUL bytes.
+may follow (binary PLY, binary and binary_compressed PCD, GLB, NPY, binary OFF, E57, LAS and LAZ,
+a zip archive's first entry); the text-only formats (OBJ, XYZ, JSON) must be text: UTF-8 without
+NUL bytes.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from __future__ import annotations
 import re
 import struct
 
-GEOMETRY = ("ply", "obj", "glb", "off", "pcd", "xyz", "npy")
+GEOMETRY = ("ply", "obj", "glb", "off", "pcd", "xyz", "npy", "e57", "las", "laz")
 SNIFF_BYTES = 4096
 
 _NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
@@ -64,6 +65,30 @@ def _npy(head: bytes) -> bool:
     return len(head) >= 10 and head.startswith(b"\x93NUMPY") and head[6] in (1, 2, 3)
 
 
+def _e57(head: bytes) -> bool:
+    """ASTM E2807: the file signature, then the major version (1) as a 32-bit integer."""
+    return len(head) >= 12 and head.startswith(b"ASTM-E57") and struct.unpack_from("<I", head, 8)[0] == 1
+
+
+def _las(head: bytes) -> str | None:
+    """'las' or 'laz' (LASzip sets bit 7 of the point data format id) for a LAS 1.x header."""
+    if len(head) < 105 or not head.startswith(b"LASF") or head[24] != 1 or head[25] > 4:
+        return None
+    return "laz" if head[104] & 0x80 else "las"
+
+
+_ZIP_METHODS = {0, 8, 9, 12, 14}   # stored, deflate, deflate64, bzip2, lzma
+
+
+def _zip(head: bytes) -> bool:
+    """A zip archive: a local file header with a known method and a name of printable characters."""
+    if len(head) < 31 or not head.startswith(b"PK\x03\x04"):
+        return False
+    method, name_len = struct.unpack_from("<H", head, 8)[0], struct.unpack_from("<H", head, 26)[0]
+    name = head[30:30 + name_len]
+    return method in _ZIP_METHODS and name_len >= 1 and all(32 <= b < 127 or b >= 128 for b in name)
+
+
 def _off(head: bytes) -> bool:
     first = head.split(b"\n", 1)[0].strip()
     try:
@@ -74,11 +99,19 @@ def _off(head: bytes) -> bool:
 
 
 def sniff(head: bytes) -> str | None:
-    """'ply', 'obj', 'glb', 'off', 'pcd', 'xyz', 'npy', 'json', or None for anything else."""
+    """'ply', 'obj', 'glb', 'off', 'pcd', 'xyz', 'npy', 'e57', 'las', 'laz', 'zip', 'json', or None
+    for anything else."""
     if not head:
         return None
     if _ply(head):
         return "ply"
+    if _e57(head):
+        return "e57"
+    las = _las(head)
+    if las:
+        return las
+    if _zip(head):
+        return "zip"
     if _glb(head):
         return "glb"
     if _npy(head):

@@ -23,8 +23,8 @@ from service.problems import Problem
 from service.sniff import GEOMETRY, SNIFF_BYTES, sniff
 
 FILE_FIELDS = {
-    "reference": GEOMETRY,
-    "rescan": GEOMETRY,
+    "reference": GEOMETRY + ("zip",),   # a zip: an RGB-D frame folder (service/archives.py)
+    "rescan": GEOMETRY + ("zip",),
     "poses": ("json",),
     "rescan_to_reference": ("json", "xyz"),  # a 4x4 matrix: JSON or 16 numbers as text
 }

@@ -21,7 +21,7 @@ from sqlalchemy.exc import IntegrityError
 from sse_starlette.sse import EventSourceResponse
 
 from pipeline.config import PipelineConfig  # pydantic only: the service imports no other pipeline module
-from service import jobstore, limits, netguard, reconcile
+from service import archives, jobstore, limits, netguard, reconcile
 from service.jsondepth import TooDeep, check_depth
 from service.auth import Caller, current_caller
 from service.db import FINAL_STATES, QUEUED, RUNNING, SUCCEEDED, Job, new_id, session_scope, utcnow
@@ -132,9 +132,14 @@ async def _submit(request: Request, caller: Caller, idempotency_key: str | None,
 
         if idempotency_key:
             await check_quota()
-        job_id = new_id()
         inputs = {k: {"file": f"{k}.{v['kind']}", "kind": v["kind"], "size": v["size"], "sha256": v["sha256"]}
                   for k, v in parsed.files.items()}
+        for k, v in parsed.files.items():   # an RGB-D frame folder as a zip: checked and unpacked now
+            if v["kind"] == "zip":
+                unpacked = await run_in_threadpool(archives.unpack_rgbd_zip, v["path"], staging / k, k)
+                await run_in_threadpool(v["path"].unlink)
+                inputs[k].update(file=k, kind="rgbd", archive="zip", **unpacked)
+        job_id = new_id()
         await run_in_threadpool(storage.commit_upload, staging, job_id)
         committed = True
         job = Job(id=job_id, tenant=caller.tenant, status=QUEUED, label=label, config=config, inputs=inputs,
