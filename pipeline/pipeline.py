@@ -309,20 +309,18 @@ class _Run:
         return self._once("supervoxels", run)
 
     def descriptors(self):
-        """Per side, the points that enter the matching and their descriptors (:class:`Described`)."""
+        """Per side, the points that enter the matching and their descriptors (:class:`Described`).
+        What the descriptor can do is what :class:`~pipeline.features.Descriptor` declares."""
         def run():
             cfg, initial = self.cfg, self.initial()
-            descriptor = get_descriptor(cfg.descriptor)
             eyes = np.array([c.center for c in self.cameras])
             thinned = [thin_points(scan.points, scan.colors, cfg.descriptor.voxel_size) for scan in (self.ref, self.res)]
-            if hasattr(descriptor, "with_frame"):  # descriptors with room-normalised inputs share one frame
-                descriptor = descriptor.with_frame(thinned[0][0], thinned[1][0])
+            # one descriptor for both scans (one that normalises by the room gives both one frame)
+            descriptor = get_descriptor(cfg.descriptor).with_frame(thinned[0][0], thinned[1][0])
+            context = descriptor.context_radius   # None: the whole scan is context
             sides = []
             self.described_points = 0   # points the descriptor ran on, both sides (for s per 100k points)
             dets = (initial.reference_points, initial.rescan_points)
-            context = getattr(descriptor, "context_radius", None)  # None: needs the whole scan
-            regional = getattr(descriptor, "regional", False)      # describe(..., where=) runs only what it needs
-            n_views = int(getattr(descriptor, "yaw_views", 1))
             for k, ((pts, cols), det_pts) in enumerate(zip(thinned, dets)):
                 keep = np.ones(len(pts), dtype=bool)
                 if cfg.registration.match_region == "detections":   # each side near its own detections
@@ -339,23 +337,22 @@ class _Run:
                     self.prog.report(0.5 * (k + 1))
                     continue
                 normals = oriented_normals(pts, cfg.descriptor.normal_radius, eyes)
-                kwargs = {"where": keep} if regional else {}
                 # the rescan of a descriptor that is not rotation invariant: also turned about the
                 # vertical through its region's centre, one description per turn
-                turns = yaw_turns(n_views, pts[keep].mean(axis=0)) if k == 1 and n_views > 1 else np.eye(4)[None]
+                n_views = descriptor.yaw_views if k == 1 else 1
+                turns = yaw_turns(n_views, pts[keep].mean(axis=0)) if n_views > 1 else np.eye(4)[None]
                 descs = []
                 for j, g in enumerate(turns):
                     moved_pts = transform_points(g, pts)
-                    # the points the descriptor runs on (a regional one: those of the blocks it runs)
-                    self.described_points += descriptor.points_run(moved_pts, keep) if regional else len(pts)
-                    if j == 0 and getattr(descriptor, "skip_structure", False):
-                        # the building (floor, walls...) never moves: out of the matching (the
-                        # network still sees it as context)
-                        desc, labels = descriptor.describe_and_label(moved_pts, cols, normals, **kwargs)
-                        keep = keep & ~np.isin(labels, descriptor.structure_labels())
-                        kwargs = {"where": keep} if regional else {}
+                    self.described_points += descriptor.points_run(moved_pts, keep)
+                    if j == 0:
+                        # the building (floor, walls...) never moves: out of the matching, where the
+                        # descriptor tells it (the network still sees it as context)
+                        desc, structure = descriptor.describe_with_structure(moved_pts, cols, normals, where=keep)
+                        if structure is not None:
+                            keep = keep & ~structure
                     else:
-                        desc = descriptor.describe(moved_pts, cols, normals @ g[:3, :3].T, **kwargs)
+                        desc = descriptor.describe(moved_pts, cols, normals @ g[:3, :3].T, where=keep)
                     descs.append(desc[keep])
                     self.prog.report(0.5 * (k + (j + 1) / len(turns)))
                 if len(turns) == 1:

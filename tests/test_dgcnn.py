@@ -296,3 +296,21 @@ def test_pipeline_leaves_structure_out_of_the_matching(tmp_path):
     assert min(low_all) > 0.15, low_all           # the floor around the changes is matched ...
     assert max(low_skip) < 0.03, low_skip         # ... unless the network says it is floor
     assert all(0 < b < a for a, b in zip(n_all, n_skip))
+
+
+def test_describe_with_structure_marks_structure_only_when_asked():
+    """The DGCNN's answers to the descriptor interface (pipeline.features.Descriptor): the
+    whole scan is context, and the building-structure mask comes with skip_structure only."""
+    rng = np.random.default_rng(13)
+    pts = _synthetic_room(rng)
+    net = _random_network(14)
+    plain = DGCNNDescriptor(network=net, device="cpu", threads=2)
+    assert plain.context_radius is None
+    feat, structure = plain.describe_with_structure(pts, None, None)
+    assert structure is None
+    np.testing.assert_allclose(feat, plain.describe(pts, None, None), atol=1e-5)
+    skip = DGCNNDescriptor(network=net, device="cpu", threads=2, skip_structure=True)
+    feat, structure = skip.describe_with_structure(pts, None, None)
+    _, labels = skip.describe_and_label(pts, None, None)
+    np.testing.assert_array_equal(structure, np.isin(labels, skip.structure_labels()))
+    np.testing.assert_allclose(feat, plain.describe(pts, None, None), atol=1e-5)

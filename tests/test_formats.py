@@ -212,9 +212,11 @@ def _box_room():
     return room + box
 
 
-def write_generic_rgbd(folder: Path, mesh, n_frames: int = 12, drop_pose: int | None = None) -> np.ndarray:
+def write_generic_rgbd(folder: Path, mesh, n_frames: int = 12, drop_pose: int | None = None,
+                       pose_frame: np.ndarray | None = None) -> np.ndarray:
     """The generic layout, from depth ray-cast on ``mesh`` (exact depth, mm, 16-bit PNG): frames
-    on a circle at 1.4 m height looking around the room. Returns the (n, 4, 4) poses."""
+    on a circle at 1.4 m height looking around the room; ``pose_frame`` (4x4) is applied to the
+    poses written (the capture in another frame). Returns the (n, 4, 4) poses in the mesh's frame."""
     import open3d as o3d
     from PIL import Image
 
@@ -241,7 +243,7 @@ def write_generic_rgbd(folder: Path, mesh, n_frames: int = 12, drop_pose: int | 
         shade = np.clip(80 + 60 * depth, 0, 255).astype(np.uint8)
         Image.fromarray(np.dstack([shade, shade, 255 - shade])).save(folder / "color" / f"{i:04d}.png")
         if i != drop_pose:
-            np.savetxt(folder / "pose" / f"{i:04d}.txt", c2w)
+            np.savetxt(folder / "pose" / f"{i:04d}.txt", c2w if pose_frame is None else pose_frame @ c2w)
     return np.array(poses)
 
 
@@ -269,6 +271,34 @@ def test_rgbd_generic_folder_fused_into_the_room(tmp_path):
     # a coarser voxel: a cap on the cube's resolution grows it, and says so
     coarse = load_scan(tmp_path / "room", InputConfig(rgbd={"max_resolution": 32}))
     assert coarse.source["tsdf_resolution"] == 32 and coarse.source["tsdf_voxel_m"] > 0.1
+
+
+def test_rgbd_rescan_folder_views_carried_into_the_references_frame(tmp_path):
+    """A mesh reference and an RGB-D rescan captured in another frame (turned 90 degrees, shifted):
+    the rescan's frames, carried by the rescan-to-reference transform, are the views: the reference
+    is seen exactly as from the same frames captured in its own frame, not as from the frames left
+    where they were."""
+    import open3d as o3d
+
+    from pipeline import detect_changes
+    mesh = _box_room()
+    o3d.io.write_triangle_mesh(str(tmp_path / "room.ply"), mesh)
+    t = np.eye(4)
+    t[:3, :3], t[:3, 3] = rot_z(90), [4.0, -1.0, 0.3]   # rescan -> reference
+    write_generic_rgbd(tmp_path / "other", mesh, n_frames=8, pose_frame=np.linalg.inv(t))
+    write_generic_rgbd(tmp_path / "same", mesh, n_frames=8)
+    cfg = {**FAST, "input": {"sample_spacing": 0.03, "rgbd": {"voxel_size": 0.03}}, "alignment": {"mode": "off"}}
+    moved = detect_changes(tmp_path / "room.ply", tmp_path / "other", rescan_to_reference=t, config=cfg)
+    inp = moved.inputs
+    assert inp["poses"] == "rescan_frames" and inp["views"] == 8 and inp["rescan"]["format"] == "rgbd"
+    assert inp["reference"]["format"] == "ply"
+    same = detect_changes(tmp_path / "room.ply", tmp_path / "same", config=cfg).inputs
+    assert abs(inp["coverage"] - same["coverage"]) < 1e-3, (inp["coverage"], same["coverage"])
+    left = load_scan(tmp_path / "other", InputConfig(sample_spacing=0.03, rgbd={"voxel_size": 0.03})).cameras
+    stayed = detect_changes(tmp_path / "room.ply", tmp_path / "other", poses=list(left), rescan_to_reference=t,
+                            config=cfg).inputs
+    assert abs(stayed["coverage"] - same["coverage"]) > 0.01, (stayed["coverage"], same["coverage"])
+    assert len(moved.objects) == 0, [o.change for o in moved.objects]   # the same room
 
 
 def test_rgbd_folder_errors(tmp_path):
@@ -307,6 +337,31 @@ def test_rgbd_folder_errors(tmp_path):
                         "--out", str(tmp_path / "o"), "--quiet"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert r.stderr.startswith("ocm: error: reference unmatched: RGB-D folder: 4 depth images but 3 poses"), r.stderr
+
+
+def test_frame_views_reference_first_else_the_rescans_carried_by_the_alignment():
+    from dataclasses import replace
+
+    from pipeline.io import frame_views
+    from pipeline.views import Camera, look_at
+    pts = room_points(200)
+    ref = load_scan_from(pts)
+    cams = tuple(Camera(160, 120, 100.0, 100.0, 79.5, 59.5, look_at(np.array([1.0, 1.0, 1.5]), np.array([2.0, 1.0, 1.0])))
+                 for _ in range(2))
+    m = np.eye(4)
+    m[:3, :3], m[:3, 3] = rot_z(90), [0.5, -1.0, 0.2]
+    assert frame_views(ref, ref, m) is None   # no folder: generated views (or --poses)
+    views = frame_views(replace(ref, cameras=cams), replace(ref, cameras=cams[:1]), m)
+    assert views.source == "reference_frames" and len(views) == 2
+    assert np.array_equal(views[0].camera_to_world, cams[0].camera_to_world)   # already in the reference's frame
+    views = frame_views(ref, replace(ref, cameras=cams), m)
+    assert views.source == "rescan_frames"
+    assert np.allclose(views[1].camera_to_world, m @ cams[1].camera_to_world)   # carried into the reference's frame
+
+
+def load_scan_from(points):
+    from pipeline.io import scan_from_arrays
+    return scan_from_arrays(points, None, None, InputConfig(sample_spacing=0.001))
 
 
 def test_find_layout_by_names():
@@ -392,7 +447,7 @@ def test_seven_scenes_folders_through_ocm_detect(tmp_path):
     assert inp["coverage"] > 0.3   # the frames see the fused scene
     # one static session: the alignment keeps it, and little is found changed
     assert np.allclose(np.asarray(inp["alignment"]["matrix"])[:3, 3], 0, atol=0.05)
-    assert len(result["objects"]) <= 3, [o["change"] for o in result["objects"]]
+    assert len(result["objects"]) <= 1, [o["change"] for o in result["objects"]]   # 0 at 80dd786
 
 
 # --- end to end: a synthetic pair given as E57 and LAZ --------------------------------------------

@@ -367,8 +367,9 @@ class DGCNNDescriptor:
         it learnt from are axis-aligned, and an object turned by 40 degrees or more no longer
         matches itself. See :func:`pipeline.pipeline.yaw_turns`.
     skip_structure : bool
-        Tells the pipeline to leave points the network labels as building structure
-        (:data:`STRUCTURE_CLASSES`) out of the matching (it calls :meth:`describe_and_label`).
+        :meth:`describe_with_structure` also labels the points (:meth:`describe_and_label`) and
+        marks those labelled as building structure (:data:`STRUCTURE_CLASSES`): the pipeline
+        leaves them out of the matching.
     """
 
     weights: str | None = None
@@ -388,8 +389,6 @@ class DGCNNDescriptor:
     yaw_views: int = 1
     skip_structure: bool = False
     name: str = "dgcnn"
-    #: ``describe`` takes ``where=`` and runs only the blocks it needs (see :meth:`describe`)
-    regional = True
 
     def __post_init__(self) -> None:
         if self.layer not in LAYERS:
@@ -433,6 +432,12 @@ class DGCNNDescriptor:
     def dim(self) -> int:
         return LAYERS[self.layer]
 
+    @property
+    def context_radius(self) -> None:
+        """None: the network sees whole blocks in the room frame, so the whole scan is context
+        (``describe(..., where=)`` runs only the blocks that hold the needed points)."""
+        return None
+
     # -- public ---------------------------------------------------------------------------
     def describe(self, points: np.ndarray, colors: np.ndarray | None = None,
                  normals: np.ndarray | None = None, where: np.ndarray | None = None) -> np.ndarray:
@@ -462,6 +467,17 @@ class DGCNNDescriptor:
         """
         out = self._run(points, colors, (self.layer, "logits"), where)
         return _unit_rows(out[self.layer]), out["logits"].argmax(axis=1).astype(np.int64)
+
+    def describe_with_structure(self, points: np.ndarray, colors: np.ndarray | None = None,
+                                normals: np.ndarray | None = None, where: np.ndarray | None = None
+                                ) -> tuple[np.ndarray, np.ndarray | None]:
+        """:meth:`describe`, and with ``skip_structure`` the (N,) mask of the points labelled as
+        building structure (:data:`STRUCTURE_CLASSES`, one pass: :meth:`describe_and_label`);
+        without it None (and no labels are computed)."""
+        if not self.skip_structure:
+            return self.describe(points, colors, normals, where), None
+        desc, labels = self.describe_and_label(points, colors, normals, where)
+        return desc, np.isin(labels, self.structure_labels())
 
     @staticmethod
     def structure_labels() -> np.ndarray:

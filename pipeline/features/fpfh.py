@@ -26,12 +26,25 @@ class FPFHDescriptor:
 
     @property
     def context_radius(self) -> float:
-        """Points farther than this (m) from a point do not change its descriptor."""
+        """The margin (m) the pipeline's crop keeps around the points it needs. Points farther
+        than this still change a row a little (each row weights its neighbours' SPFH, whose own
+        neighbours reach 2 x ``radius``; normals need ``normal_radius`` more): on a test room,
+        up to 1e-4 of a unit row at this margin, 0 at 2 x ``radius`` with given normals."""
         return self.radius + self.normal_radius
 
+    @property
+    def yaw_views(self) -> int:
+        """1: histograms of angles between normals do not change when the scene turns."""
+        return 1
+
+    def with_frame(self, *scans: np.ndarray) -> "FPFHDescriptor":
+        """Itself: the histograms depend on the neighbourhood alone, not on a scene frame."""
+        return self
+
     def describe(self, points: np.ndarray, colors: np.ndarray | None = None,
-                 normals: np.ndarray | None = None) -> np.ndarray:
-        """(N, 3) points -> (N, 33) float32 histograms, L2-normalised (zero rows stay zero)."""
+                 normals: np.ndarray | None = None, where: np.ndarray | None = None) -> np.ndarray:
+        """(N, 3) points -> (N, 33) float32 histograms, L2-normalised (zero rows stay zero).
+        Every row is computed (``where`` is accepted and changes nothing)."""
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
         if normals is not None:
             pcd.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
@@ -43,3 +56,13 @@ class FPFHDescriptor:
         norm = np.linalg.norm(f, axis=1, keepdims=True)
         np.divide(f, norm, out=f, where=norm > 0)
         return f
+
+    def describe_with_structure(self, points: np.ndarray, colors: np.ndarray | None = None,
+                                normals: np.ndarray | None = None, where: np.ndarray | None = None
+                                ) -> tuple[np.ndarray, None]:
+        """:meth:`describe`, and None: FPFH does not tell structure from furniture."""
+        return self.describe(points, colors, normals, where), None
+
+    def points_run(self, points: np.ndarray, where: np.ndarray | None = None) -> int:
+        """Every point: :meth:`describe` computes each row."""
+        return len(points)
