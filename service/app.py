@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from fastapi import FastAPI
 
-from service import problems
+from service import docs, problems
 from service.db import migrate
 from service.logs import setup_logging
 from service.metrics import Metrics, MetricsMiddleware
+from service.openapi import check_operation_ids, operation_id
 from service.routers import health, jobs
 from service.settings import Settings, get_settings
 from service.storage import Storage
@@ -24,7 +25,8 @@ def create_app(settings: Settings | None = None, migrate_db: bool = True) -> Fas
     settings = settings or get_settings()
     setup_logging(settings.log_level, settings.log_json)
     app = FastAPI(title="Objects Can Move", version="1.0.0", description=DESCRIPTION,
-                  openapi_url="/openapi.json", docs_url="/docs", redoc_url=None)
+                  openapi_url="/openapi.json", docs_url=None, redoc_url=None,  # docs.install: no CDN
+                  generate_unique_id_function=operation_id)
     app.state.settings = settings
     app.state.storage = Storage(settings.data_dir)
     app.state.metrics = Metrics(settings)
@@ -37,6 +39,7 @@ def create_app(settings: Settings | None = None, migrate_db: bool = True) -> Fas
     app.add_middleware(MetricsMiddleware)
     app.include_router(jobs.router)
     app.include_router(health.router)
+    docs.install(app)  # /docs and /redoc from installed files
     app.openapi = lambda: _openapi(app)
     return app
 
@@ -48,6 +51,7 @@ def _openapi(app: FastAPI) -> dict:
     from fastapi.openapi.utils import get_openapi
 
     schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+    check_operation_ids(schema)
     ref = {"$ref": "#/components/schemas/ProblemDetail"}
     for item in schema["paths"].values():
         for op in item.values():
@@ -55,7 +59,18 @@ def _openapi(app: FastAPI) -> dict:
                 if code[0] in "45":
                     resp["content"] = {problems.PROBLEM_JSON: {"schema": ref}}
     comps = schema.setdefault("components", {}).setdefault("schemas", {})
+    comps.update(result_schema_components())  # GET /result's body (served as the file, so not a response_model)
     comps.pop("HTTPValidationError", None)
     comps.pop("ValidationError", None)
     app.openapi_schema = schema
     return schema
+
+
+def result_schema_components() -> dict:
+    """result.json's schema (service.result_schema.ResultV1) as OpenAPI components, the model as ``Result``."""
+    from service.result_schema import ResultV1
+
+    js = ResultV1.model_json_schema(ref_template="#/components/schemas/{model}")
+    comps = js.pop("$defs", {})
+    comps["Result"] = js
+    return comps

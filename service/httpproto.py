@@ -17,7 +17,7 @@ PROTOCOL = "service.httpproto:ProblemHTTPProtocol"
 
 
 def problem_400(msg: str) -> bytes:
-    body = json.dumps({"type": "https://objects-can-move.dev/problems/bad_request", "title": "Bad Request",
+    body = json.dumps({"type": "https://objects-can-move.dev/problems/bad_http_request", "title": "Bad Request",
                        "status": 400, "detail": msg or "Invalid HTTP request.", "code": "bad_http_request"}).encode()
     return (b"HTTP/1.1 400 Bad Request\r\ncontent-type: application/problem+json\r\n"
             b"content-length: " + str(len(body)).encode() + b"\r\nconnection: close\r\n\r\n" + body)

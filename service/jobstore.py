@@ -8,9 +8,8 @@ Every transition is a conditional UPDATE, so two processes never both win one.
 
 from __future__ import annotations
 
-import base64
-import json
-from datetime import datetime, timedelta
+import re
+from datetime import datetime, timedelta, timezone
 
 from sqlalchemy import and_, func, or_, select, update
 
@@ -43,15 +42,23 @@ def get(db_url: str, job_id: str, tenant: str | None = None) -> Job | None:
         return s.scalars(q).first()
 
 
+# a page cursor: the last row's created_at (microseconds since the epoch, UTC) and id. Every string the
+# pattern admits decodes (so the API's schema says exactly which cursors are valid)
+CURSOR_PATTERN = r"^[0-9]{1,16}_[0-9a-f]{32}$"
+_EPOCH = datetime(1970, 1, 1, tzinfo=timezone.utc)
+
+
 def encode_cursor(job: Job) -> str:
-    raw = json.dumps([job.created_at.isoformat(), job.id]).encode()
-    return base64.urlsafe_b64encode(raw).decode().rstrip("=")
+    created = job.created_at if job.created_at.tzinfo else job.created_at.replace(tzinfo=timezone.utc)
+    return f"{(created - _EPOCH) // timedelta(microseconds=1)}_{job.id}"
 
 
 def decode_cursor(cursor: str) -> tuple[datetime, str]:
-    raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4))
-    created, jid = json.loads(raw)
-    return datetime.fromisoformat(created), str(jid)
+    """(created_at, id) of a cursor; ValueError for one that does not match CURSOR_PATTERN."""
+    if not re.fullmatch(CURSOR_PATTERN, cursor):
+        raise ValueError("malformed cursor")
+    micros, jid = cursor.split("_")
+    return _EPOCH + timedelta(microseconds=int(micros)), jid
 
 
 def list_jobs(db_url: str, tenant: str, status: str | None, label: str | None, limit: int,

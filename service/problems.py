@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import re
 from http import HTTPStatus
 
 from fastapi import FastAPI, Request
@@ -11,6 +12,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 PROBLEM_JSON = "application/problem+json"
+PROBLEM_BASE = "https://objects-can-move.dev/problems/"
 log = logging.getLogger("ocm.service")
 
 
@@ -28,12 +30,18 @@ class Problem(Exception):
         self.extra = extra
 
 
+def status_code_name(status: int) -> str:
+    """The problem code of a bare HTTP status: its phrase in snake_case (404: ``not_found``)."""
+    return re.sub(r"[^a-z0-9]+", "_", HTTPStatus(status).phrase.lower()).strip("_")
+
+
 def problem_response(status: int, detail: str, code: str | None = None, headers: dict | None = None,
                      title: str | None = None, instance: str | None = None, **extra) -> JSONResponse:
-    body = {"type": f"https://objects-can-move.dev/problems/{code or HTTPStatus(status).phrase.lower().replace(' ', '-')}",
-            "title": title or HTTPStatus(status).phrase, "status": status, "detail": detail}
-    if code:
-        body["code"] = code
+    """A problem document; ``type`` is PROBLEM_BASE + ``code`` (the status's name when no code is given)."""
+    code = code or status_code_name(status)
+    body = {"type": PROBLEM_BASE + code, "title": title or HTTPStatus(status).phrase, "status": status,
+            "detail": detail}
+    body["code"] = code
     if instance:
         body["instance"] = instance
     body.update(extra)

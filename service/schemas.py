@@ -10,9 +10,17 @@ from pydantic import BaseModel, ConfigDict, Field
 JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 
 
+# the values of progress.stage: the pipeline's stages in the order they run (the last three only for
+# the baseline methods), and "done" once the pipeline has finished (a test keeps this to pipeline.STAGES)
+PROGRESS_STAGES = ("load", "alignment", "views", "render", "detect", "supervoxels", "descriptors", "registration",
+                   "optimization", "objects", "taneja", "ransac-inliers", "c2c", "done")
+
+
 class Progress(BaseModel):
-    stage: str | None = Field(None, description="Pipeline stage now running (load, views, render, detect, "
-                              "supervoxels, descriptors, registration, optimization, objects); null while queued.")
+    stage: str | None = Field(None, description="The pipeline stage running now, one of: " + ", ".join(
+        PROGRESS_STAGES[:-1]) + " (the last three for baseline methods only); \"done\" once the pipeline has "
+        "finished (the result is being written, or the job has succeeded); null while queued. A string, not an "
+        "enum: a later pipeline may add stages.", examples=["registration"])
     fraction: float = Field(0.0, ge=0, le=1, description="Overall processing progress (uploads are not counted).")
 
 
@@ -43,7 +51,8 @@ class JobLinks(BaseModel):
     cancel: str
     result: str
     archive: str
-    files: str = Field(description="Prefix of the result folder's files, e.g. {files}/objects/0_rescan.ply.")
+    files: str = Field(description="The result folder's file listing (GET); each file is {files}/{path}, "
+                       "e.g. {files}/objects/0_rescan.ply.")
 
 
 class Job(BaseModel):
@@ -79,8 +88,9 @@ class ProblemDetail(BaseModel):
     title: str
     status: int
     detail: str
-    code: str | None = None
-    instance: str | None = None
+    code: str = Field(description="Machine-readable; type is https://objects-can-move.dev/problems/{code}. "
+                      "E.g. not_found, unauthorized, bad_config, range_not_satisfiable, broker_unavailable.")
+    instance: str | None = Field(None, description="The request path.")
 
 
 class Health(BaseModel):
@@ -91,14 +101,42 @@ class Health(BaseModel):
 class JobForm(BaseModel):
     """The multipart form of POST /v1/jobs (documented; parsed as a stream)."""
 
-    reference: bytes = Field(description="Reference scan (PLY, OBJ, GLB, OFF, PCD, XYZ, NPY, E57, LAS or LAZ), or a zip "
-                             "of an RGB-D frame folder (checked before the job exists: 413 archive_too_large, "
-                             "422 bad_archive / bad_rgbd).",
-                             json_schema_extra={"format": "binary"})
-    rescan: bytes = Field(description="Rescan (same formats).", json_schema_extra={"format": "binary"})
-    poses: bytes | None = Field(None, description="The pipeline's poses JSON.", json_schema_extra={"format": "binary"})
-    rescan_to_reference: bytes | None = Field(None, description="4x4 rescan-to-reference transform (JSON, or 16 numbers as text).",
+    reference: bytes = Field(description="The earlier scan: a triangle mesh (PLY, OBJ, GLB/glTF binary, OFF) or a point "
+                             "cloud (PLY without faces, PCD, XYZ/TXT with 3 or 6 columns, NPY N x 3 or N x 6, E57 "
+                             "with one or several scans, LAS/LAZ), in metres, z up; or a zip of an RGB-D frame folder "
+                             "(7-Scenes, 3RScan or the generic layout; fused by TSDF, its frames' poses the views; "
+                             "checked before the job exists: 413 archive_too_large, 422 bad_archive / bad_rgbd); the "
+                             "format is sniffed from the first bytes (not the file name); at most "
+                             "OCM_MAX_UPLOAD_BYTES (415/413 otherwise).", json_schema_extra={"format": "binary"})
+    rescan: bytes = Field(description="The new scan: the same formats and units. Need not be aligned to the reference "
+                          "(the alignment stage finds its pose).", json_schema_extra={"format": "binary"})
+    poses: bytes | None = Field(None, description="Camera poses (JSON): row-major 4x4 camera-to-world matrices in "
+                                "metres, convention opencv (default) or opengl, optional intrinsics per frame; "
+                                "without it viewpoints are generated.", json_schema_extra={"format": "binary"})
+    rescan_to_reference: bytes | None = Field(None, description="A 4x4 rescan-to-reference transform, row-major, "
+                                              "metres: JSON (list of lists or {\"matrix\": ...}) or 16 numbers as "
+                                              "text; applied first, the alignment starts from it.",
                                               json_schema_extra={"format": "binary"})
-    config: str | None = Field(None, description="The pipeline's config as a JSON object; unknown keys are refused (422).")
-    callback_url: str | None = Field(None, description="Gets a signed POST (Standard Webhooks) when the job ends.")
-    label: str | None = Field(None, max_length=500, description="Free text, e.g. site/room; filter with ?label=.")
+    config: str | None = Field(None, description="The pipeline's config as a JSON object (`ocm config` prints the "
+                               "defaults); unknown keys, values out of this service's bounds or nesting deeper than "
+                               "32 levels are refused (422 bad_config).")
+    callback_url: str | None = Field(None, description="http(s) URL that gets a signed POST (Standard Webhooks) when "
+                                     "the job ends; loopback, private and link-local targets are refused (422).")
+    label: str | None = Field(None, max_length=500, description="Free text, e.g. site-a/room-3; filter with ?label=.")
+
+
+class ResultFile(BaseModel):
+    """One regular file of a job's result folder."""
+
+    path: str = Field(description="Relative to the result folder, e.g. objects/0_rescan.ply.")
+    size: int = Field(ge=0, description="Bytes.")
+    content_type: Literal["application/json", "application/octet-stream"] = Field(
+        description="What GET {href} answers with (PLY point files are application/octet-stream).")
+    sha256: str = Field(pattern=r"^[0-9a-f]{64}$", description="SHA-256 of the content (hex).")
+    href: str = Field(description="Where to GET it: /v1/jobs/{id}/files/{path}.")
+
+
+class ResultFileList(BaseModel):
+    """The result folder's regular files (symbolic links are neither followed nor listed), sorted by path."""
+
+    items: list[ResultFile]

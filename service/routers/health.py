@@ -20,7 +20,7 @@ from service.schemas import Health, ProblemDetail
 router = APIRouter(tags=["operations"])
 
 
-@router.get("/healthz", response_model=Health, summary="Liveness")
+@router.get("/healthz", response_model=Health, summary="Liveness", name="get_health")
 def healthz() -> Health:
     return Health(status="ok")
 
@@ -49,7 +49,7 @@ def _checks(settings) -> dict[str, str]:
     return checks
 
 
-@router.get("/readyz", response_model=Health, summary="Readiness: database, broker and storage answer",
+@router.get("/readyz", response_model=Health, name="get_readiness", summary="Readiness: database, broker and storage answer",
             responses={503: {"model": ProblemDetail, "content": {"application/problem+json": {}}}})
 async def readyz(request: Request):
     checks = await run_in_threadpool(_checks, request.app.state.settings)
@@ -59,7 +59,7 @@ async def readyz(request: Request):
     return problem_response(503, f"Not ready: {bad}.", "not_ready", checks=checks)
 
 
-@router.get("/metrics", summary="Prometheus metrics (operators: Authorization: Bearer OCM_METRICS_TOKEN)",
+@router.get("/metrics", name="get_metrics", summary="Prometheus metrics (operators: Authorization: Bearer OCM_METRICS_TOKEN)",
             responses={200: {"content": {"text/plain": {"schema": {"type": "string"}}}},
                        401: {"model": ProblemDetail, "content": {"application/problem+json": {}}},
                        403: {"model": ProblemDetail, "content": {"application/problem+json": {}}}},

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import json
 import logging
 import os
@@ -27,17 +28,33 @@ from service.auth import Caller, current_caller
 from service.db import FINAL_STATES, QUEUED, RUNNING, SUCCEEDED, Job, new_id, session_scope, utcnow
 from service.problems import PROBLEM_JSON, Problem
 from service.queue import enqueue_job, enqueue_webhook
-from service.schemas import Job as JobOut, JobForm, JobList, ProblemDetail
+from service.result_schema import ResultV1
+from service.schemas import Job as JobOut, JobForm, JobList, ProblemDetail, ResultFile, ResultFileList
 from service.uploads import parse_job_upload
 
 log = logging.getLogger("ocm.service")
+MAX_PAGE = 100
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
 JobId = Annotated[str, PathParam(pattern=r"^[0-9a-f]{32}$", description="Job id (32 hex digits).")]
 
 
+_PROBLEM_HEADERS = {
+    401: {"WWW-Authenticate": {"description": "Bearer (the API key).", "schema": {"type": "string"}}},
+    416: {"Content-Range": {"description": "bytes */SIZE", "schema": {"type": "string"}}},
+    429: {"Retry-After": {"description": "Seconds.", "schema": {"type": "string"}}},
+    503: {"Retry-After": {"description": "Seconds.", "schema": {"type": "string"}}},
+}
+
+
 def _problems(*codes: int) -> dict:
-    return {c: {"model": ProblemDetail, "content": {PROBLEM_JSON: {}}} for c in codes}
+    """Error responses: application/problem+json ProblemDetail (with the headers they carry)."""
+    out = {}
+    for c in codes:
+        out[c] = {"model": ProblemDetail, "content": {PROBLEM_JSON: {}}}
+        if c in _PROBLEM_HEADERS:
+            out[c]["headers"] = _PROBLEM_HEADERS[c]
+    return out
 
 
 def _form_schema() -> dict:
@@ -48,8 +65,9 @@ def _form_schema() -> dict:
             prop.update(inner)
         prop.pop("default", None)
         if prop.get("format") == "binary" or prop.get("contentMediaType"):
+            described = {k: prop[k] for k in ("title", "description") if k in prop}
             prop.clear()
-            prop.update({"type": "string", "format": "binary"})
+            prop.update({"type": "string", "format": "binary", **described})
     schema["additionalProperties"] = False
     schema.pop("title", None)
     return {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": schema}}}}
@@ -76,9 +94,15 @@ def _accepted(job: Job, replayed: bool = False) -> JSONResponse:
 @router.post("", status_code=202, response_model=JobOut, summary="Submit a job",
              openapi_extra=_form_schema(),
              responses={202: {"description": "Accepted; Location: /v1/jobs/{id}",
-                              "headers": {"Location": {"schema": {"type": "string"}}}},
+                              "headers": {"Location": {"schema": {"type": "string"}},
+                                          "Idempotent-Replayed": {"description": "true when an Idempotency-Key "
+                                                                  "replay returned the earlier job.",
+                                                                  "schema": {"type": "string"}}},
+                              "links": {op: {"operationId": op, "parameters": {"job_id": "$response.body#/id"}}
+                                        for op in ("get_job", "job_events", "cancel_job", "delete_job", "get_result",
+                                                   "list_files", "get_archive")}},
                         **_problems(400, 401, 408, 413, 415, 422, 429, 503)})
-async def submit(request: Request, caller: Annotated[Caller, Depends(current_caller)],
+async def submit_job(request: Request, caller: Annotated[Caller, Depends(current_caller)],
                  idempotency_key: Annotated[str | None, Header(max_length=200, description=(
                      "Same key + same payload returns the same job; same key + other payload: 422."))] = None):
     app = request.app
@@ -226,15 +250,20 @@ def _withdraw(db_url: str, storage, job_id: str) -> None:
 
 @router.get("", response_model=JobList, summary="The caller's jobs, newest first", responses=_problems(400, 401, 422))
 def list_jobs(request: Request, caller: Annotated[Caller, Depends(current_caller)],
-              status: Annotated[Literal["queued", "running", "succeeded", "failed", "cancelled"] | None, Query()] = None,
-              label: Annotated[str | None, Query(max_length=500)] = None,
-              limit: Annotated[int, Query(ge=1, le=100)] = 20,
-              cursor: Annotated[str | None, Query(max_length=500, pattern=r"^[A-Za-z0-9_-]+$")] = None) -> JobList:
+              status: Annotated[Literal["queued", "running", "succeeded", "failed", "cancelled"] | None, Query(
+                  description="Only jobs in this state.")] = None,
+              label: Annotated[str | None, Query(max_length=500, description="Only jobs with this label "
+                                                 "(exact match).")] = None,
+              limit: Annotated[int, Query(ge=1, le=MAX_PAGE, description=f"Jobs per page, 1 to {MAX_PAGE} "
+                                          "(default 20).")] = 20,
+              cursor: Annotated[str | None, Query(max_length=60, pattern=jobstore.CURSOR_PATTERN, description=(
+                  "The next_cursor of the previous page (keyset pagination: stable under inserts)."))] = None,
+              ) -> JobList:
     cur = None
-    if cursor:
+    if cursor:  # the query's pattern admits only decodable cursors; this is the guard behind it
         try:
             cur = jobstore.decode_cursor(cursor)
-        except Exception:
+        except (ValueError, OverflowError):
             raise Problem(400, "Malformed cursor.", "bad_cursor")
     rows, nxt = jobstore.list_jobs(request.app.state.settings.db_url, caller.tenant, status, label, limit, cur)
     return JobList(items=[jobstore.to_out(r) for r in rows], next_cursor=nxt)
@@ -245,10 +274,32 @@ def get_job(request: Request, job_id: JobId, caller: Annotated[Caller, Depends(c
     return jobstore.to_out(_load(request, caller, job_id))
 
 
-@router.get("/{job_id}/events", summary="Server-Sent Events: the current state, then every change until final",
-            response_class=Response,
-            responses={200: {"description": "event: job, data: the job as JSON",
-                             "content": {"text/event-stream": {"schema": {"type": "string"}}}},
+def _sse_event(name: str, data_schema: dict, description: str, with_id: bool) -> dict:
+    props = {"event": {"const": name}, "data": {"type": "string", "contentMediaType": "application/json",
+                                                 "contentSchema": data_schema}}
+    if with_id:
+        props["id"] = {"type": "string", "description": "1, 2, 3, ... in the order sent."}
+    return {"type": "object", "title": f"{name} event", "description": description, "required": ["event", "data"],
+            "properties": props}
+
+
+_SSE_ITEM = {"oneOf": [
+    _sse_event("job", {"$ref": "#/components/schemas/Job"}, "The job (as GET /v1/jobs/{id} answers): first its "
+               "state when the stream opens, then after every change (status, progress, attempts, ...). The stream "
+               "ends after the event of a final state (succeeded, failed, cancelled).", True),
+    _sse_event("deleted", {"type": "object", "required": ["id"], "properties": {"id": {"type": "string"}}},
+               "The job was deleted meanwhile (DELETE /v1/jobs/{id}); the stream ends.", False),
+]}
+_SSE_DESCRIPTION = ("A Server-Sent Events stream (text/event-stream, UTF-8), one event per change: `event: job` "
+                    "with `id: N` and `data:` the job as JSON, or a last `event: deleted` with `data: {\"id\": ...}`. "
+                    "Comment lines (`: ping`) keep the connection alive every 15 s. Each event is described by "
+                    "`itemSchema` (OpenAPI 3.2's way; an event's `data` is JSON per its `contentSchema`).")
+
+
+@router.get("/{job_id}/events", summary="Follow a job: Server-Sent Events until it ends",
+            description=_SSE_DESCRIPTION, response_class=Response,
+            responses={200: {"description": "The event stream; it ends after a final state, or `deleted`.",
+                             "content": {"text/event-stream": {"itemSchema": _SSE_ITEM}}},
                        **_problems(401, 404, 422)})
 async def job_events(request: Request, job_id: JobId, caller: Annotated[Caller, Depends(current_caller)]):
     settings = request.app.state.settings
@@ -372,15 +423,41 @@ def _file(request: Request, path, media_type: str, filename: str | None = None) 
     return resp
 
 
-_FILE_RESPONSES = {200: {"content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}},
-                   206: {"description": "Partial content (Range)"}, 304: {"description": "Not modified (ETag)"},
-                   **_problems(400, 401, 404, 409, 416, 422)}
+_BINARY = {"schema": {"type": "string", "format": "binary"}}
+_H = lambda d: {"description": d, "schema": {"type": "string"}}  # noqa: E731
+_CACHE_HEADERS = {"ETag": _H("Weak entity tag (size and mtime); send it back as If-None-Match."),
+                  "Last-Modified": _H("HTTP date; If-Modified-Since works too."),
+                  "Accept-Ranges": _H("bytes: Range requests are answered 206.")}
+_RANGE_DOC = ("Conditional and partial requests: `If-None-Match` (weak comparison, `*`) or `If-Modified-Since` "
+              "answer 304; `Range: bytes=...` answers 206 (one range: that part with the file's content type; "
+              "several: multipart/byteranges), 416 for a range outside the file, 400 for a malformed one.")
+
+
+def _file_responses(types: dict, partial_types: dict) -> dict:
+    """200 with ``types``, 206 with ``partial_types`` (+ multipart/byteranges), 304, and the problems."""
+    return {200: {"description": "The file.", "content": types, "headers": _CACHE_HEADERS},
+            206: {"description": "Part of the file (Range).", "content": {**partial_types, "multipart/byteranges": {}},
+                  "headers": {"Content-Range": _H("bytes START-END/SIZE (one range).")}},
+            304: {"description": "Not modified (If-None-Match / If-Modified-Since).",
+                  "headers": {"ETag": _CACHE_HEADERS["ETag"], "Last-Modified": _CACHE_HEADERS["Last-Modified"]}},
+            **_problems(400, 401, 404, 409, 416, 422)}
+
+
+# a result file is served as application/json (.json: any JSON) or application/octet-stream (the rest):
+# octet-stream first, so a generated client reads every file as bytes
+_FILE_TYPES = {"application/octet-stream": _BINARY, "application/json": {}}
+_FILE_RESPONSES = _file_responses(_FILE_TYPES, {"application/octet-stream": _BINARY, "application/json": {}})
+
+
+def _media_type(path) -> str:
+    return "application/json" if str(path).endswith(".json") else "application/octet-stream"
 
 
 @router.get("/{job_id}/result", summary="The pipeline's result.json (409 until succeeded)",
+            description="The result folder's result.json (schema below), served as the file itself. " + _RANGE_DOC,
             response_class=Response,
-            responses={200: {"content": {"application/json": {"schema": {"type": "object"}}}},
-                       **_problems(400, 401, 404, 409, 416, 422)})
+            responses=_file_responses({"application/json": {"schema": {"$ref": "#/components/schemas/Result"}}},
+                                      {"application/json": {}}))
 def get_result(request: Request, job_id: JobId, caller: Annotated[Caller, Depends(current_caller)]):
     _succeeded(request, caller, job_id)
     path = request.app.state.storage.resolve_result_file(job_id, "result.json")
@@ -389,21 +466,76 @@ def get_result(request: Request, job_id: JobId, caller: Annotated[Caller, Depend
     return _file(request, path, "application/json")
 
 
-@router.get("/{job_id}/files/{path:path}", summary="A file of the result folder (Range and ETag)",
+_sha_cache: dict[tuple, str] = {}
+
+
+def _sha256(path, st) -> str:
+    """SHA-256 of a result file, remembered per (path, inode, size, mtime): result files never change in place."""
+    key = (str(path), st.st_ino, st.st_size, st.st_mtime_ns)
+    digest = _sha_cache.get(key)
+    if digest is None:
+        h = hashlib.sha256()
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+        digest = h.hexdigest()
+        if len(_sha_cache) > 4096:
+            _sha_cache.clear()
+        _sha_cache[key] = digest
+    return digest
+
+
+@router.get("/{job_id}/files", response_model=ResultFileList, summary="The result folder's files",
+            description="Every regular file of the result folder (symbolic links neither followed nor listed), "
+                        "sorted by path, with size, content type, SHA-256 and where to GET it.",
+            responses=_problems(401, 404, 409, 422))
+def list_files(request: Request, job_id: JobId, caller: Annotated[Caller, Depends(current_caller)]) -> ResultFileList:
+    _succeeded(request, caller, job_id)
+    items = []
+    for p, rel in request.app.state.storage.result_files(job_id):
+        try:
+            st = os.stat(p)
+            digest = _sha256(p, st)
+        except OSError:  # removed meanwhile
+            continue
+        items.append(ResultFile(path=rel, size=st.st_size, content_type=_media_type(rel), sha256=digest,
+                                href=f"/v1/jobs/{job_id}/files/{rel}"))
+    return ResultFileList(items=items)
+
+
+@router.get("/{job_id}/files/{path:path}", summary="A file of the result folder",
+            description="A regular file of the result folder (GET .../files lists them): result.json as "
+                        "application/json, the rest (PLY point files) as application/octet-stream; never through a "
+                        "symbolic link. " + _RANGE_DOC,
             response_class=Response, responses=_FILE_RESPONSES)
-def get_file(request: Request, job_id: JobId, path: str, caller: Annotated[Caller, Depends(current_caller)]):
+def get_file(request: Request, job_id: JobId,
+             path: Annotated[str, PathParam(description="Relative to the result folder, e.g. objects/0_rescan.ply.")],
+             caller: Annotated[Caller, Depends(current_caller)]):
     _succeeded(request, caller, job_id)
     p = request.app.state.storage.resolve_result_file(job_id, path)
     if p is None:
         raise Problem(404, f"No file {path!r} in the result.", "not_found")
-    media = "application/json" if p.suffix == ".json" else "application/octet-stream"
-    return _file(request, p, media)
+    return _file(request, p, _media_type(p))
 
 
-@router.get("/{job_id}/archive", summary="The result folder as a zip", response_class=Response,
-            responses={200: {"content": {"application/zip": {"schema": {"type": "string", "format": "binary"}}}},
-                       **_problems(400, 401, 404, 409, 416, 422)})
+def _archive_type(request: Request) -> str:
+    """application/zip, or application/octet-stream for a client that accepts that and not zip."""
+    accept = request.headers.get("accept", "").lower()
+    if "application/octet-stream" in accept and not any(t in accept for t in ("application/zip", "*/*",
+                                                                              "application/*")):
+        return "application/octet-stream"
+    return "application/zip"
+
+
+_ARCHIVE_TYPES = {"application/zip": _BINARY, "application/octet-stream": _BINARY}
+
+
+@router.get("/{job_id}/archive", summary="The result folder as a zip",
+            description="The result folder's regular files as one zip (made once, kept; links neither followed nor "
+                        "stored), as application/zip (or application/octet-stream when the request's Accept asks "
+                        "for that and not for zip). " + _RANGE_DOC,
+            response_class=Response, responses=_file_responses(_ARCHIVE_TYPES, _ARCHIVE_TYPES))
 def get_archive(request: Request, job_id: JobId, caller: Annotated[Caller, Depends(current_caller)]):
     _succeeded(request, caller, job_id)
     path = request.app.state.storage.archive(job_id)
-    return _file(request, path, "application/zip", filename=f"ocm-{job_id}.zip")
+    return _file(request, path, _archive_type(request), filename=f"ocm-{job_id}.zip")

@@ -207,7 +207,8 @@ def test_list_filters_and_cursor(alice, pair):
     assert seen == ids[::-1]  # newest first, every job once
     cancelled = alice.get("/v1/jobs", params={"label": label, "status": "cancelled"}).json()["items"]
     assert [j["id"] for j in cancelled] == [ids[0]]
-    assert_problem(alice.get("/v1/jobs", params={"cursor": "AAAA"}), 400, "bad_cursor")  # well-formed, not ours
+    # the query's pattern admits exactly the cursors that decode (so a schema-valid one is never refused)
+    assert_problem(alice.get("/v1/jobs", params={"cursor": "AAAA"}), 422, "validation_error")
     assert_problem(alice.get("/v1/jobs", params={"cursor": "!!!"}), 422)
     assert_problem(alice.get("/v1/jobs", params={"status": "exploded"}), 422)
     assert_problem(alice.get("/v1/jobs", params={"limit": 0}), 422)
