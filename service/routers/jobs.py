@@ -22,7 +22,7 @@ from sqlalchemy.exc import IntegrityError
 from sse_starlette.sse import EventSourceResponse
 
 from pipeline.config import PipelineConfig  # pydantic only: the service imports no other pipeline module
-from service import archives, jobstore, limits, netguard, reconcile
+from service import archives, jobstore, limits, netguard, reconcile, scanfiles
 from service.jsondepth import TooDeep, check_depth
 from service.auth import Caller, current_caller
 from service.db import FINAL_STATES, QUEUED, RUNNING, SUCCEEDED, Job, new_id, session_scope, utcnow
@@ -159,6 +159,8 @@ async def _submit(request: Request, caller: Caller, idempotency_key: str | None,
         inputs = {k: {"file": f"{k}.{v['kind']}", "kind": v["kind"], "size": v["size"], "sha256": v["sha256"]}
                   for k, v in parsed.files.items()}
         for k, v in parsed.files.items():   # an RGB-D frame folder as a zip: checked and unpacked now
+            if v["kind"] in ("e57", "las", "laz"):   # their headers: a broken file is answered now
+                await run_in_threadpool(scanfiles.check_scan_file, v["path"], v["kind"], k)
             if v["kind"] == "zip":
                 unpacked = await run_in_threadpool(archives.unpack_rgbd_zip, v["path"], staging / k, k)
                 await run_in_threadpool(v["path"].unlink)

@@ -100,6 +100,34 @@ def test_e57_and_laz_uploads_run_to_the_end(client, pair, tmp_path):
     assert "E57 scan 5 asked" in job["error"]["message"]
 
 
+def test_broken_e57_and_las_refused_before_any_job(client, pair, tmp_path):
+    import pye57
+    from test_formats import room_points
+    good_e57, good_las = tmp_path / "good.e57", tmp_path / "good.las"
+    write_e57(good_e57, [{"xyz": room_points()}])
+    write_las(good_las, room_points())
+    empty_e57 = tmp_path / "empty.e57"
+    pye57.E57(str(empty_e57), mode="w").close()
+    bad_header = bytearray(good_las.read_bytes())
+    bad_header[94:96] = (100).to_bytes(2, "little")   # a header size below the 227 bytes of LAS 1.2
+    files = {
+        "cut.e57": (good_e57.read_bytes()[:3000], "unreadable_file", "not a readable E57 file"),
+        "empty.e57": (empty_e57.read_bytes(), "empty_geometry", "E57 without points"),
+        "cut.las": (good_las.read_bytes()[:5000], "unreadable_file", "truncated"),
+        "header.las": (bytes(bad_header), "unreadable_file", "not a readable LAS file"),
+    }
+    no_points = tmp_path / "none.las"
+    write_las(no_points, np.zeros((0, 3)))
+    files["none.las"] = (no_points.read_bytes(), "empty_geometry", "counts no point")
+    before = client.get("/v1/jobs", params={"limit": 100}).json()["items"]
+    for name, (content, code, words) in files.items():
+        p = tmp_path / f"bad-{name}"
+        p.write_bytes(content)
+        body = assert_problem(submit(client, {**pair, "rescan": p}), 422, code)
+        assert words in body["detail"] and body["field"] == "rescan", (name, body)
+    assert client.get("/v1/jobs", params={"limit": 100}).json()["items"] == before
+
+
 def test_rgbd_zips_fused_by_the_worker_as_by_ocm_detect(client, rgbd_pair, tmp_path):
     r = submit(client, {"reference": rgbd_pair["ref_zip"], "rescan": rgbd_pair["res_zip"]}, config=RGBD_CONFIG)
     assert r.status_code == 202, r.text
