@@ -400,6 +400,29 @@ needs_7scenes = pytest.mark.skipif(not (SEVEN_SCENES / "frames").is_dir(),
 
 @needs_7scenes
 @pytest.mark.shared_data
+def test_seven_scenes_fused_mesh_matches_the_real_depth():
+    """The shared 7-Scenes copy (camera-intrinsics.txt above frames/), every 20th frame fused: the
+    mesh, ray-cast from the fused frames' own cameras (the views), gives back their real depth
+    (7-13 mm median at 73661ee; a wrong pose convention or depth scale is off by decimetres)."""
+    import open3d as o3d
+    from PIL import Image
+
+    from pipeline.render import raycast_depth
+    scan = load_scan(SEVEN_SCENES, InputConfig(rgbd={"frame_step": 20, "voxel_size": 0.03}), "reference")
+    assert scan.source["layout"] == "7scenes" and scan.source["frames"] == 25 and len(scan.cameras) == 25
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(scan.vertices.astype(np.float32)),
+                        o3d.core.Tensor(scan.triangles.astype(np.uint32)))
+    for k in (0, 7, 15, 24):   # fused frame k is the folder's frame 20 k: frame-(40 k)
+        depth = raycast_depth(scene, scan.cameras[k])
+        real = np.asarray(Image.open(SEVEN_SCENES / "frames" / f"frame-{40 * k:06d}.depth.png")) / 1000.0
+        ok = np.isfinite(depth) & (real > 0) & (real < 4)
+        assert ok.mean() > 0.6, (k, ok.mean())
+        assert np.median(np.abs(depth[ok] - real[ok])) < 0.02, (k, np.median(np.abs(depth[ok] - real[ok])))
+
+
+@needs_7scenes
+@pytest.mark.shared_data
 def test_rgbd_3rscan_layout_from_real_frames(tmp_path):
     """The 3RScan layout (sequence/_info.txt, 16-bit PGM depth at a lower resolution than colour)
     made from real 7-Scenes frames: depth halved to 320x240, colour kept at 640x480."""
