@@ -419,6 +419,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--format", choices=["table", "json", "markdown"], default="table")
     r.add_argument("--quiet", action="store_true")
     r.set_defaults(func=_cmd_eval_3rscan)
+    from .scene_cli import add_parser as add_scene_parser
+    add_scene_parser(sub)   # ocm scene init|revisit|promote|history
     for name in SERVICE_COMMANDS:
         sub.add_parser(name, help=f"service: `ocm {name} --help`", add_help=False)
     return p

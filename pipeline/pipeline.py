@@ -204,12 +204,15 @@ def load_gt_transforms(source) -> list[np.ndarray]:
 class _Run:
     """The stages of one pair, each computed once and shared by the methods that need it."""
 
-    def __init__(self, reference, rescan, poses, cfg: PipelineConfig, prog: "_Progress", rescan_to_reference):
+    def __init__(self, reference, rescan, poses, cfg: PipelineConfig, prog: "_Progress", rescan_to_reference,
+                 reference_cache=None):
         self.cfg, self.prog = cfg, prog
+        self.refcache = reference_cache   # pipeline/reference.py: the reference's products, computed once
         self.stage_time: dict[str, float] = {}
         t0 = time.perf_counter()
         prog.stage("load")
-        self.ref = reference if isinstance(reference, Scan) else load_scan(reference, cfg.input, "reference")
+        self.ref = self._reference_product("scan", lambda: reference if isinstance(reference, Scan)
+                                           else load_scan(reference, cfg.input, "reference"))
         prog.report(0.5)
         res = rescan if isinstance(rescan, Scan) else _load_rescan(rescan, cfg, self.ref)
         given = np.eye(4)
@@ -220,9 +223,13 @@ class _Run:
         ta = time.perf_counter()
         self.stage_time["load"] = ta - t0
         prog.stage("alignment")   # from the given transform, if any; never moves the reference
+        up_ref = self.refcache.get("up", cfg) if self.refcache is not None else None
         self.alignment: Alignment = align_scans(self.ref.points, res.points, cfg.alignment,
                                                 unit_spacing(self.ref.spacing, self.ref.vertices, self.ref.triangles),
-                                                unit_spacing(res.spacing, res.vertices, res.triangles))
+                                                unit_spacing(res.spacing, res.vertices, res.triangles),
+                                                up_reference=up_ref)
+        if self.refcache is not None and up_ref is None:
+            self.refcache.put("up", cfg, self.alignment.up_reference)
         if self.alignment.method not in ("identity", "off"):
             res = transform_scan(res, self.alignment.matrix)
         self.rescan_to_reference = self.alignment.matrix @ given   # the whole transform applied
@@ -250,7 +257,8 @@ class _Run:
             if cams:
                 cams = [replace(c, camera_to_world=self.to_work @ c.camera_to_world) for c in cams]
         if cams is None:
-            self.cameras = generate_views(self.ref.points, cfg.views)
+            self.cameras = self._reference_product("views", lambda: generate_views(self.ref.points, cfg.views),
+                                                   framed=True)
             self.pose_source = "generated"
         else:
             self.cameras = cams
@@ -258,6 +266,22 @@ class _Run:
         self.stage_time["views"] = time.perf_counter() - t1
         self._cache: dict = {}
         self._nested: list[float] = []
+
+    def _reference_product(self, name: str, compute, framed: bool = False, when: bool = True):
+        """``compute()``, or the reference cache's copy of it (stored on a miss). ``framed``: the
+        product lives in the working frame, so it is used only when this run's frame is the same."""
+        if self.refcache is None or not when:
+            return compute()
+        hit = self.refcache.get(name, self.cfg)
+        if hit is not None:
+            if not framed:
+                return hit
+            frame, value = hit
+            if np.array_equal(frame, self.to_work):
+                return value
+        value = compute()
+        self.refcache.put(name, self.cfg, (self.to_work, value) if framed else value)
+        return value
 
     def _once(self, name, fn, needs=()):
         """``fn()`` once per run, cached under ``name``. ``needs``: the stages ``fn`` uses, computed
@@ -279,8 +303,9 @@ class _Run:
     def initial(self):
         def render():
             det, ref, res, prog = self.cfg.detection, self.ref, self.res, self.prog
-            d_s = render_depths(ref, self.cameras, det.splat_radius_factor * ref.spacing,
-                                lambda f: prog.report(0.5 * f))
+            d_s = self._reference_product("depths", lambda: render_depths(
+                ref, self.cameras, det.splat_radius_factor * ref.spacing, lambda f: prog.report(0.5 * f)),
+                framed=True, when=self.pose_source == "generated")
             if not any(np.isfinite(d).any() for d in d_s):
                 raise InputError(f"poses: none of the {len(self.cameras)} views sees the reference scan",
                                  "poses_see_nothing")
@@ -303,7 +328,8 @@ class _Run:
     def supervoxels(self):
         def run():
             ref, res, cfg = self.ref, self.res, self.cfg
-            a = compute_supervoxels(ref.points, ref.colors, ref.normals, cfg.supervoxels, ref.spacing)
+            a = self._reference_product("supervoxels", lambda: compute_supervoxels(
+                ref.points, ref.colors, ref.normals, cfg.supervoxels, ref.spacing), framed=True)
             self.prog.report(0.5)
             return a, compute_supervoxels(res.points, res.colors, res.normals, cfg.supervoxels, res.spacing)
         return self._once("supervoxels", run)
@@ -425,10 +451,11 @@ def run_methods(reference: str | Path | Scan, rescan: str | Path | Scan, methods
                 config: PipelineConfig | dict | str | Path | None = None,
                 progress: ProgressFn | None = None,
                 rescan_to_reference: str | Path | np.ndarray | None = None,
-                gt_transforms=None, keep_stages: bool = False) -> dict[str, ChangeResult]:
+                gt_transforms=None, keep_stages: bool = False, reference_cache=None) -> dict[str, ChangeResult]:
     """Several methods on one pair, each shared stage computed once (the benchmark). Each
     result's ``timings_s`` holds the stages that method needs and their sum as ``total``, as if
-    it had run alone."""
+    it had run alone. ``reference_cache``: a :class:`pipeline.reference.ReferenceCache` of this
+    reference; what depends on the reference alone is taken from it (or stored in it)."""
     for m in methods:
         if m not in METHODS:
             raise InputError(f"method: unknown method {m!r} (one of {', '.join(METHODS)})", "bad_config")
@@ -438,7 +465,7 @@ def run_methods(reference: str | Path | Scan, rescan: str | Path | Scan, methods
     if cfg.descriptor.name != "fpfh" and {"ours", "ransac-inliers"} & set(methods):
         get_descriptor(cfg.descriptor)   # missing or unreadable weights fail before any work
     prog = _Progress(progress)
-    run = _Run(reference, rescan, poses, cfg, prog, rescan_to_reference)
+    run = _Run(reference, rescan, poses, cfg, prog, rescan_to_reference, reference_cache)
     base = {k: run.stage_time[k] for k in ("load", "alignment", "views")}
     outputs = {m: run.method(m, gt_transforms) for m in methods}
     prog.finish()
@@ -465,6 +492,9 @@ def run_methods(reference: str | Path | Scan, rescan: str | Path | Scan, methods
                                 "given_transform": run.given_transform},
                   "up": {**run.up.to_dict(), "turned_to_z_up": turned},
                   "views": len(run.cameras), "poses": run.pose_source, **match_stats}
+        if reference_cache is not None:   # what of the reference's own work was reused (or stored)
+            inputs["reference_cache"] = {"reused": sorted(set(reference_cache.hits)),
+                                         "stored": sorted(set(reference_cache.stored))}
         if initial is not None:
             inputs.update({"coverage": round(initial.coverage, 4), "threshold_m": round(initial.threshold, 4),
                            "surface_tolerance_m": round(initial.tolerance, 4),
@@ -503,7 +533,8 @@ def detect_changes(reference: str | Path | Scan, rescan: str | Path | Scan,
                    config: PipelineConfig | dict | str | Path | None = None,
                    progress: ProgressFn | None = None,
                    rescan_to_reference: str | Path | np.ndarray | None = None,
-                   keep_stages: bool = False, method: str = "ours", gt_transforms=None) -> ChangeResult:
+                   keep_stages: bool = False, method: str = "ours", gt_transforms=None,
+                   reference_cache=None) -> ChangeResult:
     """Detect moved, added and removed objects between two scans of one scene.
 
     Parameters
@@ -521,7 +552,10 @@ def detect_changes(reference: str | Path | Scan, rescan: str | Path | Scan,
         practitioner's peer (cloud-to-cloud distance over 5 cm + Euclidean clustering, removed /
         added by side, no moves, no rendering).
     gt_transforms : for ``gt-transforms``: a ground-truth result.json (path or dict) or 4x4 list.
+    reference_cache : a :class:`pipeline.reference.ReferenceCache` of this reference (a scene's):
+        the reference's own products (loaded scan, up, generated views, renders, supervoxels) are
+        taken from it when there and stored in it when not; the result is the same.
     """
     return run_methods(reference, rescan, [method], poses=poses, config=config, progress=progress,
                        rescan_to_reference=rescan_to_reference, gt_transforms=gt_transforms,
-                       keep_stages=keep_stages)[method]
+                       keep_stages=keep_stages, reference_cache=reference_cache)[method]

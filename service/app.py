@@ -9,7 +9,7 @@ from service.db import migrate
 from service.logs import setup_logging
 from service.metrics import Metrics, MetricsMiddleware
 from service.openapi import check_operation_ids, operation_id
-from service.routers import health, jobs
+from service.routers import health, jobs, scenes
 from service.settings import Settings, get_settings
 from service.storage import Storage
 
@@ -38,6 +38,7 @@ def create_app(settings: Settings | None = None, migrate_db: bool = True) -> Fas
     problems.install(app)
     app.add_middleware(MetricsMiddleware)
     app.include_router(jobs.router)
+    app.include_router(scenes.router)
     app.include_router(health.router)
     docs.install(app)  # /docs and /redoc from installed files
     app.openapi = lambda: _openapi(app)

@@ -68,6 +68,7 @@ class Job(Base):
         UniqueConstraint("tenant", "idempotency_key", name="uq_jobs_tenant_idempotency_key"),
         Index("ix_jobs_tenant_created", "tenant", "created_at", "id"),
         Index("ix_jobs_status", "status"),
+        UniqueConstraint("scene_id", "scene_visit", name="uq_jobs_scene_visit"),
     )
 
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
@@ -98,6 +99,35 @@ class Job(Base):
     webhook_status: Mapped[str | None] = mapped_column(String(16), nullable=True)
     webhook_attempts: Mapped[int] = mapped_column(Integer, default=0)
     files_expired: Mapped[bool] = mapped_column(Boolean, default=False)
+    # a scene's revisit (service/scenestore.py): the scene, the visit number, what it compares to
+    scene_id: Mapped[str | None] = mapped_column(String(32), nullable=True, index=True)
+    scene_visit: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    compare_to: Mapped[str | None] = mapped_column(String(16), nullable=True)
+    baseline: Mapped[dict | None] = mapped_column(JSON, nullable=True)
+
+
+class Scene(Base):
+    """One reference scan per room or site; its revisits are jobs with ``scene_id``."""
+
+    __tablename__ = "scenes"
+    __table_args__ = (
+        UniqueConstraint("tenant", "idempotency_key", name="uq_scenes_tenant_idempotency_key"),
+        Index("ix_scenes_tenant_created", "tenant", "created_at", "id"),
+    )
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    tenant: Mapped[str] = mapped_column(String(200))
+    label: Mapped[str | None] = mapped_column(String(500), nullable=True)
+    meta: Mapped[dict | None] = mapped_column("metadata", JSON, nullable=True)
+    config: Mapped[dict | None] = mapped_column(JSON, nullable=True)
+    created_at: Mapped[datetime] = mapped_column(TZ, default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(TZ, default=utcnow)
+    reference: Mapped[dict] = mapped_column(JSON)          # the reference in use: file, kind, size, sha256, visit
+    reference_version: Mapped[int] = mapped_column(Integer, default=0)   # + 1 at every promote
+    references: Mapped[list | None] = mapped_column(JSON, nullable=True)  # every reference it has had
+    visits: Mapped[int] = mapped_column(Integer, default=0)              # revisits numbered so far
+    idempotency_key: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    request_hash: Mapped[str | None] = mapped_column(String(64), nullable=True)
 
 
 _engines: dict[str, Engine] = {}

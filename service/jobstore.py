@@ -31,6 +31,8 @@ def to_out(job: Job) -> JobOut:
         error={"code": job.error_code, "message": job.error_message or ""} if job.error_code else None,
         summary=job.summary, timings_s=job.stage_timings or {}, cancel_requested=bool(job.cancel_requested),
         inputs={k: {"kind": v["kind"], "size": v["size"], "sha256": v["sha256"]} for k, v in (job.inputs or {}).items()},
+        scene=None if not job.scene_id else {"id": job.scene_id, "visit": job.scene_visit, "compare_to": job.compare_to,
+                                             "baseline_visit": (job.baseline or {}).get("visit", 0)},
         links=job_links(job.id))
 
 

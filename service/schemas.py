@@ -55,6 +55,16 @@ class JobLinks(BaseModel):
                        "e.g. {files}/objects/0_rescan.ply.")
 
 
+class JobScene(BaseModel):
+    """The scene a revisit job belongs to (POST /v1/scenes/{id}/revisits)."""
+
+    id: str
+    visit: int = Field(description="The revisit's number in its scene: 1, 2, ...")
+    compare_to: Literal["reference", "previous"]
+    baseline_visit: int = Field(description="The visit it is compared to: 0 the first reference, k revisit k "
+                                "(a promoted reference, or the previous visit).")
+
+
 class Job(BaseModel):
     model_config = ConfigDict(from_attributes=True)
 
@@ -71,6 +81,7 @@ class Job(BaseModel):
     timings_s: dict[str, float] = Field(default_factory=dict, description="Seconds per pipeline stage (last attempt).")
     cancel_requested: bool = False
     inputs: dict[str, InputFile] = Field(default_factory=dict)
+    scene: JobScene | None = Field(None, description="Set for a scene's revisit; null for a pair job.")
     links: JobLinks
 
 

@@ -57,9 +57,12 @@ class ParsedUpload:
 
 
 class _Collector:
-    def __init__(self, staging: Path, max_bytes: int):
+    def __init__(self, staging: Path, max_bytes: int, file_fields: dict | None = None,
+                 text_fields: dict | None = None):
         self.staging = staging
         self.max_bytes = max_bytes
+        self.file_fields = FILE_FIELDS if file_fields is None else file_fields
+        self.text_fields = TEXT_FIELDS if text_fields is None else text_fields
         self.cur: _Part | None = None
         self.hname = bytearray()
         self.hval = bytearray()
@@ -97,15 +100,15 @@ class _Collector:
         part = self.cur
         part.name = name
         part.filename = filename.decode("utf-8", "replace") if filename is not None else None
-        if name not in FILE_FIELDS and name not in TEXT_FIELDS:
+        if name not in self.file_fields and name not in self.text_fields:
             raise Problem(422, f"Unknown form field {name!r}.", "unknown_field")
         if name in self.seen:
             raise Problem(422, f"Form field {name!r} given twice.", "duplicate_field")
         self.seen.add(name)
-        if name in FILE_FIELDS:
+        if name in self.file_fields:
             part.path = self.staging / f".{name}.part"
             part.fh = open(part.path, "wb")
-            if "json" in FILE_FIELDS[name]:  # dropped once the part is sniffed as something else
+            if "json" in self.file_fields[name]:  # dropped once the part is sniffed as something else
                 part.depth = DepthGauge()
 
     def on_part_data(self, data, start, end):
@@ -113,8 +116,8 @@ class _Collector:
         chunk = data[start:end]
         if part.fh is None:  # a text field
             part.text += chunk
-            if len(part.text) > TEXT_FIELDS[part.name]:
-                raise Problem(422, f"Form field {part.name!r} is longer than {TEXT_FIELDS[part.name]} bytes.",
+            if len(part.text) > self.text_fields[part.name]:
+                raise Problem(422, f"Form field {part.name!r} is longer than {self.text_fields[part.name]} bytes.",
                               "field_too_long")
             return
         part.size += len(chunk)
@@ -154,7 +157,7 @@ class _Collector:
 
     def _check_kind(self, part: _Part):
         kind = sniff(bytes(part.head))
-        allowed = FILE_FIELDS[part.name]
+        allowed = self.file_fields[part.name]
         if kind not in allowed:
             what = "empty" if not part.head else (kind or "unknown")
             raise Problem(415, f"File {part.name!r} is {what}, not one of: {', '.join(allowed)}.",
@@ -175,13 +178,17 @@ class _Collector:
 
 
 async def parse_job_upload(request: Request, staging: Path, max_bytes: int,
-                           body_timeout_s: float = 30.0, min_rate: float = 0.0) -> ParsedUpload:
+                           body_timeout_s: float = 30.0, min_rate: float = 0.0, file_fields: dict | None = None,
+                           text_fields: dict | None = None) -> ParsedUpload:
     """Parse the multipart body as it streams in. 408 when nothing arrives for body_timeout_s, or
     when, past body_timeout_s, the body has come at less than min_rate bytes/s on average (a
-    client trickling a byte now and then holds a slot as long as a stalled one)."""
+    client trickling a byte now and then holds a slot as long as a stalled one). ``file_fields``
+    and ``text_fields``: the form's fields (default: POST /v1/jobs's)."""
+    file_fields = FILE_FIELDS if file_fields is None else file_fields
+    text_fields = TEXT_FIELDS if text_fields is None else text_fields
     ctype, opts = parse_options_header(request.headers.get("content-type", ""))
     if ctype != b"multipart/form-data":
-        raise Problem(415, "POST /v1/jobs takes multipart/form-data.", "unsupported_media_type")
+        raise Problem(415, f"{request.method} {request.url.path} takes multipart/form-data.", "unsupported_media_type")
     boundary = opts.get(b"boundary")
     if not boundary:
         raise Problem(400, "multipart/form-data without a boundary.", "bad_multipart")
@@ -189,11 +196,11 @@ async def parse_job_upload(request: Request, staging: Path, max_bytes: int,
         raise Problem(400, f"The multipart boundary is longer than {MAX_BOUNDARY} characters (RFC 2046).",
                       "bad_multipart")
     declared = request.headers.get("content-length")
-    ceiling = len(FILE_FIELDS) * max_bytes + sum(TEXT_FIELDS.values()) + (1 << 20)
+    ceiling = len(file_fields) * max_bytes + sum(text_fields.values()) + (1 << 20)
     if declared and declared.isdigit() and int(declared) > ceiling:  # cannot fit: refuse before reading
         raise Problem(413, f"The request ({declared} bytes) exceeds what the upload limit of {max_bytes} bytes "
                       "per file allows.", "file_too_large", max_bytes=max_bytes)
-    col = _Collector(staging, max_bytes)
+    col = _Collector(staging, max_bytes, file_fields, text_fields)
     callbacks = {k: getattr(col, k) for k in ("on_part_begin", "on_part_data", "on_part_end", "on_header_field",
                                               "on_header_value", "on_header_end", "on_headers_finished")}
     stream = request.stream()

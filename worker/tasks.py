@@ -14,7 +14,7 @@ from celery.exceptions import SoftTimeLimitExceeded
 from pydantic import ValidationError
 
 from pipeline import Cancelled, InputError, detect_changes
-from service import jobstore, netguard
+from service import jobstore, netguard, scenestore
 from service.db import CANCELLED, FAILED, SUCCEEDED, migrate
 from service.logs import job_id_var
 from service.maintenance import cleanup as _cleanup
@@ -174,9 +174,16 @@ def _attempt(settings, db: str, storage: Storage, job_id: str, job, beat: Heartb
     try:
         if jobstore.progress(db, job_id, "load", 0.0, {}):
             raise Cancelled("cancel requested")
-        result = detect_changes(files["reference"], files["rescan"], poses=files.get("poses"), config=job.config,
-                                progress=reporter, rescan_to_reference=files.get("rescan_to_reference"))
+        reference, poses, cache = files.get("reference"), files.get("poses"), None
+        if job.scene_id:   # a scene's revisit: its baseline, fixed at submit (service/scenestore.py)
+            reference, poses, cache = _scene_inputs(storage, job, poses)
+        result = detect_changes(reference, files["rescan"], poses=poses, config=job.config,
+                                progress=reporter, rescan_to_reference=files.get("rescan_to_reference"),
+                                reference_cache=cache)
         result.write(tmp)
+        if job.scene_id:   # its rescan in the scene's frame: a later baseline or reference
+            from pipeline.scenes import write_aligned_rescan
+            write_aligned_rescan(result, scenestore.aligned_rescan(storage, job_id))
         os.replace(tmp, storage.result_dir(job_id))
         result_dict = result.to_dict()
         summary = summarize(result_dict)
@@ -208,8 +215,29 @@ def _attempt(settings, db: str, storage: Storage, job_id: str, job, beat: Heartb
         log.warning("the job was moved on meanwhile; this attempt's outcome (%s) is dropped", status)
         return "superseded"
     log.info("job %s", status, extra={"status": status, "code": error[0] if error else None})
+    if job.scene_id and status == SUCCEEDED:
+        try:   # the scene's tracked objects, with this visit
+            scenestore.update_tracks(db, storage, job.scene_id)
+        except Exception:
+            log.exception("could not update the scene's tracked objects")
     _notify(settings, job_id)
     return status
+
+
+def _scene_inputs(storage: Storage, job, poses):
+    """(reference file, poses, reference cache) of a revisit: the baseline stored for it; the
+    reference's poses when the rescan came without; the scene's cache when it compares to the reference."""
+    from pathlib import Path
+
+    from pipeline.reference import ReferenceCache
+    base = job.baseline or {}
+    reference = Path(storage.root) / base["file"]
+    if poses is None and base.get("poses"):
+        poses = Path(storage.root) / base["poses"]
+    cache = None
+    if job.compare_to != "previous" and base.get("sha256"):
+        cache = ReferenceCache(scenestore.cache_dir(storage, job.scene_id), base["sha256"])
+    return reference, poses, cache
 
 
 def _notify(settings, job_id: str) -> None:
