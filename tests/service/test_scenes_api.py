@@ -82,8 +82,32 @@ def test_scene_resource_tenancy_idempotency_and_problems(svc, pair):
     assert [r.status_code for r in bad] == [422, 415, 422, 422, 409, 404, 422, 404]
     assert all(r.headers["content-type"].startswith(PROBLEM) for r in bad)
     assert [r.json()["code"] for r in bad[3:5]] == ["bad_compare_to", "no_previous_visit"]
+    # a revisit is a job: idempotent per tenant, listed in the history, cancelled like any job
+    with open(pair["rescan"], "rb") as fh:
+        rescan = fh.read()
+    k = {"Idempotency-Key": "visit-1"}
+    v1 = a.post(f"/v1/scenes/{sid}/revisits", files={"rescan": ("r.ply", rescan)}, headers=k)
+    v2 = a.post(f"/v1/scenes/{sid}/revisits", files={"rescan": ("r.ply", rescan)}, headers=k)
+    assert v1.status_code == v2.status_code == 202 and v1.json()["id"] == v2.json()["id"]
+    assert v2.headers["idempotent-replayed"] == "true"
+    other = a.post("/v1/scenes", files={"reference": ("r.ply", body)}).json()["id"]
+    v3 = a.post(f"/v1/scenes/{other}/revisits", files={"rescan": ("r.ply", rescan)}, headers=k)
+    assert v3.status_code == 422 and v3.json()["code"] == "idempotency_mismatch"   # same key, other scene
+    job = v1.json()
+    assert job["status"] == "queued" and job["scene"]["visit"] == 1 and job["label"] == "site-a/room-1"
+    assert b.get(f"/v1/jobs/{job['id']}").status_code == 404
+    hist = a.get(f"/v1/scenes/{sid}/history").json()
+    assert [(e["visit"], e["status"], e["job"]["id"]) for e in hist["items"]] == [(1, "queued", job["id"])]
+    assert a.get(f"/v1/scenes/{sid}").json()["revisits"] == 1
+    assert a.get(f"/v1/scenes/{sid}/objects").json() == {"visits": [], "items": []}
+    busy = a.delete(f"/v1/scenes/{sid}")
+    assert busy.status_code == 409 and busy.json()["code"] == "scene_busy"
+    assert a.post(f"/v1/jobs/{job['id']}/cancel").json()["status"] == "cancelled"
+    r = a.post(f"/v1/scenes/{sid}/reference", json={"revisit_id": job["id"]})
+    assert r.status_code == 409 and r.json()["code"] == "not_succeeded"
     assert a.delete(f"/v1/scenes/{sid}").status_code == 204
     assert a.get(f"/v1/scenes/{sid}").status_code == 404
+    assert a.get(f"/v1/jobs/{job['id']}").status_code == 404   # its revisits went with it
 
 
 @pytest.fixture(scope="module")
