@@ -9,7 +9,7 @@ from service.db import migrate
 from service.logs import setup_logging
 from service.metrics import Metrics, MetricsMiddleware
 from service.openapi import check_operation_ids, operation_id
-from service.routers import health, jobs, scenes
+from service.routers import health, jobs, scenes, views
 from service.settings import Settings, get_settings
 from service.storage import Storage
 
@@ -41,6 +41,8 @@ def create_app(settings: Settings | None = None, migrate_db: bool = True) -> Fas
     app.include_router(scenes.router)
     app.include_router(health.router)
     docs.install(app)  # /docs and /redoc from installed files
+    app.include_router(views.router)   # the browser viewer (HTML shells, previews)
+    views.mount_static(app)
     app.openapi = lambda: _openapi(app)
     return app
 

@@ -75,6 +75,9 @@ class Settings(BaseSettings):
     metrics_token: str | None = Field(
         None, description="Bearer token for /metrics; unset: /metrics answers 403 (it is for operators only).")
     sse_poll_s: float = Field(0.5, gt=0, description="How often an SSE stream looks at the job.")
+    preview_points: int = Field(
+        200_000, ge=1000, le=5_000_000, description="At most this many points per side in the browser viewer's "
+        "preview files (written by the worker when a job succeeds).")
     log_level: str = "INFO"
     log_json: bool = True
 

@@ -23,6 +23,7 @@ from service.settings import get_settings
 from service.storage import Storage, pid_alive
 from service.webhooks import signed_request, webhook_secret
 from worker.app import app
+from worker.preview import remove_previews, write_previews
 
 log = logging.getLogger("ocm.worker")
 CHANGE_KINDS = ("moved", "added", "removed", "changed")
@@ -163,6 +164,7 @@ def _attempt(settings, db: str, storage: Storage, job_id: str, job, beat: Heartb
     # a redelivered job starts over cleanly: nothing of an earlier attempt is kept
     shutil.rmtree(storage.result_dir(job_id), ignore_errors=True)
     (job_dir / "archive.zip").unlink(missing_ok=True)
+    remove_previews(job_dir)
     for p in job_dir.glob(".result-*"):
         shutil.rmtree(p, ignore_errors=True)
     inputs = storage.inputs_dir(job_id)
@@ -184,6 +186,7 @@ def _attempt(settings, db: str, storage: Storage, job_id: str, job, beat: Heartb
         if job.scene_id:   # its rescan in the scene's frame: a later baseline or reference
             from pipeline.scenes import write_aligned_rescan
             write_aligned_rescan(result, scenestore.aligned_rescan(storage, job_id))
+        _previews(result, job_dir, settings.preview_points)
         os.replace(tmp, storage.result_dir(job_id))
         result_dict = result.to_dict()
         summary = summarize(result_dict)
@@ -238,6 +241,16 @@ def _scene_inputs(storage: Storage, job, poses):
     if job.compare_to != "previous" and base.get("sha256"):
         cache = ReferenceCache(scenestore.cache_dir(storage, job.scene_id), base["sha256"])
     return reference, poses, cache
+
+
+def _previews(result, job_dir, max_points: int) -> None:
+    """The viewer's decimated point files (worker/preview.py), before the result appears; a
+    failure here leaves the job's result intact (the viewer then shows the objects alone)."""
+    try:
+        info = write_previews(result, job_dir, max_points)
+        log.info("previews written", extra={"points": {k: v["points"] for k, v in info["sides"].items()}})
+    except Exception:
+        log.exception("could not write the viewer's previews")
 
 
 def _notify(settings, job_id: str) -> None:
