@@ -39,6 +39,14 @@ def cleanup(settings: Settings) -> dict:
         if jid not in known and now - storage.job_dir(jid).stat().st_mtime > stale_s:
             storage.remove_job(jid)
             report["orphan_dirs"] += 1
+    # scene folders without a scene (a crash between moving the reference and inserting the row)
+    from service import scenestore
+    on_disk = scenestore.scene_ids_on_disk(storage)
+    known = scenestore.existing_ids(db, on_disk)
+    for sid in on_disk:
+        if sid not in known and now - scenestore.scene_dir(storage, sid).stat().st_mtime > stale_s:
+            scenestore.remove_dir(storage, sid)
+            report["orphan_dirs"] += 1
     storage.sweep_trash()
 
     # 'running' for longer than the hard time limit: its worker is gone (the limit kills it)

@@ -169,12 +169,29 @@ def delete(db_url: str, storage: Storage, scene_id: str, tenant: str) -> list[st
         s.execute(sql_delete(Scene).where(Scene.id == scene_id, Scene.tenant == tenant))
     for jid in ids:
         storage.remove_job(jid)
+    remove_dir(storage, scene_id)
+    return ids
+
+
+def scene_ids_on_disk(storage: Storage) -> list[str]:
+    root = storage.root / "scenes"
+    return [p.name for p in root.iterdir() if p.is_dir()] if root.is_dir() else []
+
+
+def existing_ids(db_url: str, ids: list[str]) -> set[str]:
+    if not ids:
+        return set()
+    with session_scope(db_url) as s:
+        return set(s.scalars(select(Scene.id).where(Scene.id.in_(ids))).all())
+
+
+def remove_dir(storage: Storage, scene_id: str) -> None:
+    """The scene's folder vanishes at once (renamed aside), then is deleted."""
     d = scene_dir(storage, scene_id)
     if d.exists():
         trash = storage.root / f".trash-scene-{scene_id}-{uuid.uuid4().hex[:8]}"
         os.replace(d, trash)
         shutil.rmtree(trash, ignore_errors=True)
-    return ids
 
 
 def update_tracks(db_url: str, storage: Storage, scene_id: str) -> list[dict] | None:

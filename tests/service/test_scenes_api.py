@@ -110,6 +110,31 @@ def test_scene_resource_tenancy_idempotency_and_problems(svc, pair):
     assert a.get(f"/v1/jobs/{job['id']}").status_code == 404   # its revisits went with it
 
 
+def test_cleanup_removes_orphan_scene_folders_only(svc, pair):
+    import os
+    import time
+
+    from service.maintenance import cleanup
+    from service.scenestore import scene_dir
+    from service.storage import Storage
+
+    c = svc.client(svc.new_key("cleanup"))
+    kept = _create(c, pair["reference"]).json()["id"]
+    storage = Storage(svc.data_dir)
+    orphan = scene_dir(storage, "ab" * 16)   # a reference moved in, its row never written (a crash)
+    (orphan / "reference" / "v0").mkdir(parents=True)
+    (orphan / "reference" / "v0" / "reference.ply").write_bytes(b"ply")
+    young = scene_dir(storage, "cd" * 16)
+    young.mkdir(parents=True)                 # a scene being created right now
+    old = time.time() - 7 * 3600
+    for d in (orphan, scene_dir(storage, kept)):
+        os.utime(d, (old, old))
+    report = cleanup(svc.settings())
+    assert report["orphan_dirs"] >= 1
+    assert not orphan.exists() and young.exists() and scene_dir(storage, kept).is_dir()
+    assert c.get(f"/v1/scenes/{kept}").status_code == 200
+
+
 @pytest.fixture(scope="module")
 def pg_svc(deployment_factory):
     """The revisits' pipeline runs on PostgreSQL (the resource tests above run on both databases)."""
