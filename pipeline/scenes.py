@@ -100,11 +100,13 @@ def revisit(folder: str | Path, rescan: str | Path, poses: str | Path | None = N
     index = len(scene["visits"]) + 1
     ref = scene["reference"]
     cache = None
-    if compare_to == "previous" and scene["visits"]:
+    if compare_to == "previous":
+        if not scene["visits"]:
+            raise InputError("scene: --compare-to previous needs an earlier visit; this scene has none yet",
+                             "no_previous_visit")
         prev = scene["visits"][-1]
         baseline_file, baseline, baseline_poses = folder / prev["aligned_rescan"], prev["visit"], None
     else:
-        compare_to = "reference"
         baseline_file, baseline = folder / ref["file"], ref["visit"]
         baseline_poses = folder / ref["poses"] if ref.get("poses") else None
         cache = ReferenceCache(folder / "cache", ref["sha256"])

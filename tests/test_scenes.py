@@ -117,3 +117,12 @@ def test_scene_cli_bad_input_is_one_line_exit_2(tmp_path):
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr
     r = _ocm("init", tmp_path / "new", "--reference", tmp_path / "missing.ply", check=False)
     assert r.returncode == 2 and "file not found" in r.stderr and not (tmp_path / "new" / "scene.json").exists()
+    from pipeline.evaluation.synth import SynthConfig, make_pair, write_pair
+    paths = write_pair(make_pair(3, SynthConfig(room_size=(3.0, 3.0), num_objects=1, num_moved=1, num_added=0,
+                                                num_removed=0, holes=0, point_cloud=True, sample_spacing=0.05,
+                                                num_views=4)), tmp_path / "pair")
+    _ocm("init", tmp_path / "s", "--reference", paths["reference"])
+    r = _ocm("revisit", tmp_path / "s", paths["rescan"], "--compare-to", "previous", check=False)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "needs an earlier visit" in r.stderr
+    r = _ocm("promote", tmp_path / "s", "3", check=False)
+    assert r.returncode == 2 and "no visit 3" in r.stderr
