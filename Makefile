@@ -6,7 +6,7 @@ OCM   := $(VENV)/bin/ocm
 SAMPLE ?= sample
 OUT   ?= out/demo
 
-.PHONY: install install-browser install-cutpursuit demo demo-cli test test-fast bench bench-speed bench-quick bench-full bench-dgcnn bench-real bench-real-quick serve clean
+.PHONY: install install-browser install-cutpursuit demo demo-cli test test-fast bench bench-speed bench-quick bench-full bench-dgcnn bench-real bench-real-quick bench-viewer viewer-screenshots serve clean
 
 install: $(VENV)/.installed
 
@@ -103,6 +103,14 @@ test-service: install
 
 bench-service: install
 	$(PY) scripts/bench_service.py --jobs 20 --concurrency 2
+
+# the browser viewer: how soon it is interactive on a ~1M-point job (headless Chromium, SwiftShader)
+bench-viewer: install install-browser
+	$(PY) bench/viewer.py
+
+# docs/img/viewer*.png: make demo's sample through the service, photographed in headless Chromium
+viewer-screenshots: install install-browser $(SAMPLE)/poses.json
+	$(PY) scripts/viewer_screenshots.py $(SAMPLE)
 
 # Redis if none answers, one worker (+ beat), the API on $(OCM_HOST):$(OCM_PORT) (127.0.0.1:8000)
 serve: install

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, Path as PathParam, Request
-from fastapi.responses import HTMLResponse, Response
+from fastapi.responses import HTMLResponse, RedirectResponse, Response
 from starlette.staticfiles import StaticFiles
 
 from service.auth import Caller, current_caller
@@ -65,6 +65,12 @@ def _html(name: str) -> HTMLResponse:
     body, csp = _page(name)
     return HTMLResponse(body, headers={"Cache-Control": "no-cache", "Content-Security-Policy": csp,
                                        "X-Content-Type-Options": "nosniff", "Referrer-Policy": "no-referrer"})
+
+
+@router.get("/", include_in_schema=False)
+def root() -> RedirectResponse:
+    """The service's root opens the job list."""
+    return RedirectResponse("/v1/view", status_code=307)
 
 
 @router.get("/v1/view", response_class=HTMLResponse, include_in_schema=False)

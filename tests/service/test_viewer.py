@@ -238,6 +238,9 @@ def test_pages_and_previews_over_http(svc, job):
         assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
         assert "connect-src 'self'" in r.headers["content-security-policy"] and jid not in r.text
         assert anon.get("/v1/view").status_code == 200
+        root = anon.get("/", follow_redirects=False)
+        assert root.status_code == 307 and root.headers["location"] == "/v1/view"
+        assert anon.get(f"/v1/scenes/{jid}/view").status_code == 200   # a shell too: the scene is checked by the page
         assert anon.get(f"/v1/jobs/{jid}/preview/reference").status_code == 401
         r = anon.get(f"/v1/jobs/{jid[:-1]}x/view")
         assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json"
