@@ -205,6 +205,40 @@ def test_unknown_and_foreign_jobs_give_the_problem_page(browser, svc, job):
             b.close()
 
 
+def test_a_refused_key_is_asked_again_and_never_kept(browsing, svc, job):
+    page = browsing.open("/v1/view", key="ocm_not-a-key", state="loading")
+    page.wait_for_selector("#key-form >> text=That key was refused")
+    assert page.evaluate("sessionStorage.getItem('ocm.apiKey')") is None
+    page.fill("#key-form input[name=key]", svc.key)
+    page.click("#key-form button[type=submit]")
+    page.wait_for_selector("body[data-state=ready]")
+    assert page.locator(f'#jobs tr[data-id="{job["id"]}"]').count() == 1
+    assert page.evaluate("sessionStorage.getItem('ocm.apiKey')") == svc.key
+    assert page.evaluate("localStorage.length") == 0 and "ocm_" not in page.evaluate("document.cookie")
+    # the only console errors are Chromium's lines for the refused request
+    assert browsing.errors and all("401" in e for e in browsing.errors), browsing.errors
+    page.click("#forget-key")
+    page.wait_for_selector("#key-form")
+    assert page.evaluate("sessionStorage.getItem('ocm.apiKey')") is None
+
+
+def test_a_running_job_opens_when_done_and_a_failed_one_shows_its_error(browsing, svc, pair, tmp_path):
+    bad = tmp_path / "poses.json"
+    bad.write_text(json.dumps({"frames": "nope"}))
+    with svc.client(svc.key) as c:
+        failed = submit(c, {**pair, "poses": str(bad)}).json()["id"]
+        running = submit(c, pair, label="viewer/running").json()["id"]
+    page = browsing.open(f"/v1/jobs/{running}/view", key=svc.key, state="progress")
+    assert page.locator("#progress").is_visible() and page.locator("#layout").is_hidden()
+    page.wait_for_selector("body[data-state=ready]", timeout=180_000)
+    assert page.locator("#progress").is_hidden() and page.locator("#objects li").count() >= 1
+    assert any(r.url.endswith(f"/v1/jobs/{running}/events") for r in browsing.requests)
+    browsing.open(f"/v1/jobs/{failed}/view", state="problem")
+    text = page.locator("#problem").inner_text()
+    assert "failed" in text and "bad_poses" in text, text
+    assert browsing.errors == [] and browsing.outside == []
+
+
 def test_job_list_page_follows_progress_live(browsing, svc, job, pair):
     page = browsing.open("/v1/view", key=svc.key)
     row = page.locator(f'#jobs tr[data-id="{job["id"]}"]')

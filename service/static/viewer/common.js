@@ -43,11 +43,12 @@ async function problemOf(resp) {
 export async function api(path, opts = {}) {
   if (!apiKey() && !sessionStorage.getItem(NO_KEY)) await askKey("API key:");
   for (let tries = 0; ; tries++) {
+    const sent = apiKey();
     const resp = await fetch(path, { ...opts, headers: headers(opts.headers), cache: "no-cache" });
     if (resp.ok) return resp;
     if (resp.status === 401 && tries < 3) {
       forgetKey();
-      await askKey(tries > 0 ? "That key was refused. API key:" : "API key:");
+      await askKey(sent ? "That key was refused. API key:" : "API key:");
       continue;
     }
     throw await problemOf(resp);

@@ -383,12 +383,23 @@ async function waitUntilFinal(job) {
     $("#job-status").className = `status ${j.status}`;
   };
   show(job);
+  document.body.dataset.state = "progress";
   let last = job;
-  await followEvents(`/v1/jobs/${jobId}/events`, (event, data) => {
-    if (event === "job") { last = JSON.parse(data); show(last); }
-  });
+  while (!FINAL.has(last.status)) {
+    let deleted = false;
+    await followEvents(`/v1/jobs/${jobId}/events`, (event, data) => {
+      if (event === "job") { last = JSON.parse(data); show(last); }
+      if (event === "deleted") deleted = true;
+    }).catch((e) => { if (e instanceof ApiProblem) throw e; });   // a dropped stream is followed again
+    if (deleted) throw new ApiProblem(404, { status: 404, title: "Not Found", detail: `The job ${jobId} was deleted.`, code: "not_found" });
+    if (!FINAL.has(last.status)) {
+      await new Promise((r) => setTimeout(r, 1000));
+      last = await apiJSON(`/v1/jobs/${jobId}`);
+      show(last);
+    }
+  }
   bar.hidden = true;
-  return last.status === job.status && !FINAL.has(last.status) ? apiJSON(`/v1/jobs/${jobId}`) : last;
+  return last;
 }
 
 const mark = (name) => performance.mark(`ocm:${name}`);
