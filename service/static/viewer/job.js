@@ -469,15 +469,18 @@ window.ocmViewer = {
     return new Promise((resolve) => {
       let i = 0;
       const t = performance.now();
+      const turn = new THREE.Quaternion().setFromAxisAngle(upVec, 0.02);
       const step = () => {
-        controls.rotateLeft(0.02);
-        controls.update();
+        // turned about the target as OrbitControls does, without its change event (a second render)
+        camera.position.sub(controls.target).applyQuaternion(turn).add(controls.target);
+        camera.lookAt(controls.target);
         lod(dragging);
         renderer.render(scene, camera);
         if (readBack) gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, px);
         if (++i < n) requestAnimationFrame(step);
         else {
           lod(false);
+          controls.update();
           resolve((performance.now() - t) / n);
         }
       };
