@@ -62,7 +62,7 @@ function select(visit) {
   const v = state.visits.find((x) => x.visit === visit);
   state.selected = visit;
   const f = $("#visit-view");
-  if (v && v.status === "succeeded" || v && !FINAL.has(v.status)) {
+  if (v) {   // the job viewer shows a running visit's progress and a failed one's error too
     const src = `/v1/jobs/${v.job.id}/view`;
     if (!f.src.endsWith(src)) f.src = src;
     f.hidden = false;
