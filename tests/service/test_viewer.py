@@ -350,9 +350,31 @@ def test_scene_view_puts_the_revisits_on_a_timeline(browsing, svc, pair):
     frame.locator("body[data-state=ready]").wait_for(timeout=90_000)
     assert frame.locator("#objects li").count() == history[1]["summary"]["objects"]
     assert page.locator("#tracks li").count() == len(tracks)
+    # a tracked object seen at this visit: a click selects it in the framed viewer
+    here = page.locator("#tracks li.here").first
+    tid = int(here.get_attribute("data-track"))
+    state = next(st for st in next(t for t in tracks if t["id"] == tid)["states"]
+                 if st["visit"] == 2 and st["source"] == "observed")
+    here.click()
+    frame.locator(f'#objects li.selected[data-id="{state["object_id"]}"]').wait_for()
     # another visit: its own job in the frame, and a deep link to it
     page.click('#timeline li[data-visit="1"]')
     page.wait_for_function(f"document.querySelector('#visit-view').src.endsWith('/v1/jobs/{jobs[0]}/view')")
     frame.locator("body[data-state=ready]").wait_for(timeout=90_000)
     assert page.evaluate("location.hash") == "#visit=1"
     assert browsing.errors == [] and browsing.outside == []
+
+
+def test_without_auth_the_pages_need_no_key(browser, deployment_factory):
+    d = deployment_factory("sqlite", OCM_AUTH="off")
+    d.start_api()
+    b = Browsing(browser, d.base_url)
+    try:
+        b.page.goto(d.base_url + "/v1/view")
+        b.page.click("#key-form .no-key")
+        b.page.wait_for_selector("body[data-state=ready]")
+        assert b.page.locator("#empty").is_visible()
+        assert all("authorization" not in r.headers for r in b.requests)
+        assert b.errors == [] and b.outside == []
+    finally:
+        b.close()
