@@ -190,6 +190,26 @@ def test_job_view_draws_the_result(browsing, svc, job):
     assert browsing.errors == [] and browsing.outside == []
 
 
+def test_a_job_without_previews_draws_its_objects_alone(browsing, svc, pair):
+    """Jobs finished before the worker made previews: the viewer says so and draws the objects."""
+    import shutil
+
+    with svc.client(svc.key) as c:
+        jid = submit(c, pair, label="viewer/old").json()["id"]
+        assert wait_final(c, jid)["status"] == "succeeded"
+        shutil.rmtree(svc.data_dir / "jobs" / jid / "preview")
+        r = c.get(f"/v1/jobs/{jid}/preview/reference")
+        assert r.status_code == 404 and r.json()["code"] == "preview_missing"
+        n = len(c.get(f"/v1/jobs/{jid}/result").json()["objects"])
+    page = browsing.open(f"/v1/jobs/{jid}/view", key=svc.key)
+    assert "preview_missing" in page.locator("#notice").inner_text()
+    assert page.locator("#objects li").count() == n >= 1
+    img = canvas_pixels(page)
+    for i in range(n):
+        assert color_mask(img, page.locator("#objects li").nth(i).get_attribute("data-color")).sum() >= 30
+    assert all("404" in e for e in browsing.errors) and browsing.outside == []
+
+
 def test_unknown_and_foreign_jobs_give_the_problem_page(browser, svc, job):
     for key, jid in ((svc.key, "0" * 32), (svc.other_key, job["id"])):
         b = Browsing(browser, svc.base_url)
