@@ -247,6 +247,7 @@ def test_a_running_job_opens_when_done_and_a_failed_one_shows_its_error(browsing
     bad.write_text(json.dumps({"frames": "nope"}))
     with svc.client(svc.key) as c:
         failed = submit(c, {**pair, "poses": str(bad)}).json()["id"]
+        submit(c, pair, label="viewer/ahead")   # the one worker is busy with it while the next waits
         running = submit(c, pair, label="viewer/running").json()["id"]
     page = browsing.open(f"/v1/jobs/{running}/view", key=svc.key, state="progress")
     assert page.locator("#progress").is_visible() and page.locator("#layout").is_hidden()
