@@ -158,7 +158,8 @@ def main(argv=None) -> int:
                     page.screenshot(path=str(out / "viewer-scene.png"))
                 page.goto(f"{stack.base_url}/v1/view")
                 page.wait_for_selector("body[data-state=ready]")
-                page.set_viewport_size({"width": 1400, "height": 300})
+                page.wait_for_selector("#scenes:not([hidden])" if scene_id else "#jobs")
+                page.set_viewport_size({"width": 1400, "height": 420})
                 page.screenshot(path=str(out / "viewer-jobs.png"))
             finally:
                 ctx.close()

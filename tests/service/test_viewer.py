@@ -359,7 +359,15 @@ def test_scene_view_puts_the_revisits_on_a_timeline(browsing, svc, pair):
         history = c.get(f"/v1/scenes/{sid}/history").json()["items"]
         tracks = c.get(f"/v1/scenes/{sid}/objects").json()["items"]
 
-    page = browsing.open(f"/v1/scenes/{sid}/view", key=svc.key)
+    # the job list page lists the scene too, with a link to its timeline
+    page = browsing.open("/v1/view", key=svc.key)
+    row = page.locator(f'#scenes tr[data-id="{sid}"]')
+    row.wait_for()
+    assert row.locator(".label").inner_text() == "viewer/scene" and row.locator(".revisits").inner_text() == "2"
+    assert page.locator(f'#jobs tr[data-id="{jobs[1]}"] a.scene-link').get_attribute("href") == \
+        f"/v1/scenes/{sid}/view#visit=2"
+    row.locator("a.scene-view-link").click()
+    page.wait_for_selector("body.scene-page[data-state=ready]")
     visits = page.locator("#timeline li.visit")
     assert visits.count() == 3 and visits.first.get_attribute("data-visit") == "0"
     assert [(visits.nth(i).get_attribute("data-visit"), visits.nth(i).get_attribute("data-job"),

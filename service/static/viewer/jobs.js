@@ -94,7 +94,25 @@ async function refresh() {
   }
 }
 
-document.getElementById("refresh").addEventListener("click", refresh);
+// the caller's scenes (each a timeline of revisits)
+async function loadScenes() {
+  try {
+    const page = await apiJSON("/v1/scenes?limit=25");
+    const tb = document.querySelector("#scenes tbody");
+    tb.replaceChildren(...page.items.map((sc) => el("tr", { dataset: { id: sc.id } },
+      el("td", {}, el("code", { text: sc.id.slice(0, 8), title: sc.id })),
+      el("td", { class: "label", text: sc.label || "" }),
+      el("td", { class: "revisits", text: String(sc.revisits) }),
+      el("td", { class: "muted", text: sc.reference.visit ? `revisit ${sc.reference.visit}` : "uploaded" }),
+      el("td", { class: "muted", text: fmtTime(sc.created_at) }),
+      el("td", {}, el("a", { href: `/v1/scenes/${sc.id}/view`, class: "scene-view-link", text: "timeline" })))));
+    document.getElementById("scenes").hidden = page.items.length === 0;
+  } catch (e) {
+    showProblem(e);
+  }
+}
+
+document.getElementById("refresh").addEventListener("click", () => { refresh(); loadScenes(); });
 document.getElementById("more").addEventListener("click", () => load(true));
 setInterval(() => { if (!document.hidden) refresh(); }, 10000);
-load(false);
+load(false).then(loadScenes);
