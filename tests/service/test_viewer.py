@@ -147,6 +147,11 @@ def test_job_view_draws_the_result(browsing, svc, job):
     assert (np.abs(img - img0).max(axis=2) > 30).sum() > 200
     page.click("#moved-toggle")
     page.wait_for_selector("body[data-motion='1']")
+    # the moved object's points as the rescan saw them, paler, on request
+    page.check("#show-observed")
+    page.wait_for_timeout(300)
+    assert (np.abs(canvas_pixels(page) - img).max(axis=2) > 30).sum() > 100
+    page.uncheck("#show-observed")
 
     # a click on a list row: the object's JSON, links to its files, a deep link
     other = result["objects"][-1]

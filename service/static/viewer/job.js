@@ -22,7 +22,7 @@ const $ = (sel) => document.querySelector(sel);
 if (window.top !== window) document.body.classList.add("embedded"); // framed by a scene's page
 const state = {
   job: null, result: null, objects: [], selected: null, motion: 1, background: "reference",
-  previews: {}, showBoxes: true, hiddenTypes: new Set(),
+  previews: {}, showBoxes: true, showObserved: false, hiddenTypes: new Set(),
 };
 
 // the object's own colour: a shade of its change type's hue (moved blue, added green, removed
@@ -201,6 +201,13 @@ class SceneObject {
     if (entry.change === "moved" && entry.transform && shown === "reference") {
       this.T = matrixFromRows(entry.transform);
       this.motion = motionOf(this.T, this.centroid);
+      if (geoms.rescan) {   // where the rescan saw it: compare with the transform's picture
+        const pale = this.color.clone().lerp(new THREE.Color(1, 1, 1), 0.55);
+        this.observed = new THREE.Points(geoms.rescan, new THREE.PointsMaterial({
+          size: OBJ_POINT_PX - 1, sizeAttenuation: false, color: pale, depthTest: false }));
+        this.observed.renderOrder = 1.5; // over the carried points (smaller: both stay visible)
+        this.observed.visible = false;
+      }
     }
     this.setMotion(1);
   }
@@ -222,6 +229,7 @@ class SceneObject {
 
   updateVisibility() {
     this.group.visible = !state.hiddenTypes.has(this.change);
+    if (this.observed) this.observed.visible = this.group.visible && state.showObserved;
     this.boxHelper.visible = state.showBoxes || state.selected === this;
   }
 }
@@ -440,7 +448,11 @@ async function main() {
   setupScene(upv);
   const nth = {};
   state.objects = result.objects.map((e, i) => new SceneObject(e, geoms[i], (nth[e.change] = (nth[e.change] ?? -1) + 1)));
-  for (const o of state.objects) objGroup.add(o.group);
+  for (const o of state.objects) {
+    objGroup.add(o.group);
+    if (o.observed) objGroup.add(o.observed);
+  }
+  $("#observed-label").hidden = !state.objects.some((o) => o.observed);
   await previewP;
   mark("preview");
   await setBackground("reference");
@@ -507,6 +519,11 @@ function wire() {
   $("#moved-slider").addEventListener("input", (ev) => setMotion(Number(ev.target.value)));
   $("#moved-toggle").addEventListener("click", () => setMotion(state.motion >= 0.5 ? 0 : 1));
   $("#background").addEventListener("change", (ev) => setBackground(ev.target.value).catch(showNotice));
+  $("#show-observed").addEventListener("change", (ev) => {
+    state.showObserved = ev.target.checked;
+    state.objects.forEach((o) => o.updateVisibility());
+    render();
+  });
   $("#show-boxes").addEventListener("change", (ev) => {
     state.showBoxes = ev.target.checked;
     state.objects.forEach((o) => o.updateVisibility());
