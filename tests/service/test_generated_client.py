@@ -1,6 +1,7 @@
 """A client generated from openapi/openapi.json (openapi-python-client, as an integrator would: no
 config, no workaround) drives a real service (uvicorn, a Celery worker, Redis, SQLite) through
-submit -> events -> job -> list -> result -> files -> file -> archive -> cancel -> delete."""
+submit -> events -> job -> list -> result -> files -> file -> archive -> cancel -> delete, and a scene
+through create -> get -> list -> delete."""
 
 from __future__ import annotations
 
@@ -43,6 +44,8 @@ def gen(tmp_path_factory):
         mods = {name: importlib.import_module(f"ocm_client.api.jobs.{name}") for name in (
             "submit_job", "job_events", "get_job", "list_jobs", "get_result", "list_files", "get_file",
             "get_archive", "cancel_job", "delete_job")}
+        mods.update({name: importlib.import_module(f"ocm_client.api.scenes.{name}") for name in (
+            "create_scene", "get_scene", "list_scenes", "delete_scene")})
         models = importlib.import_module("ocm_client.models")
         types = importlib.import_module("ocm_client.types")
     finally:
@@ -162,3 +165,32 @@ def test_generated_client_runs_the_whole_path(gen, svc, pair):
     gone = api["get_job"].sync_detailed(client=client, job_id=job.id)
     assert gone.status_code == 404 and isinstance(gone.parsed, models.ProblemDetail)
     assert gone.parsed.code == "not_found" and gone.parsed.type_.endswith("/not_found")
+
+
+def test_generated_client_creates_lists_and_deletes_a_scene(gen, svc, pair):
+    pkg, api, models, types = gen
+    client = pkg.AuthenticatedClient(base_url=svc.base_url, token=svc.key, timeout=httpx.Timeout(60),
+                                     raise_on_unexpected_status=True)
+    with open(pair["reference"], "rb") as ref, open(pair["poses"], "rb") as poses:
+        body = models.CreateSceneBody(reference=types.File(payload=ref, file_name="reference.ply"),
+                                      poses=types.File(payload=poses, file_name="poses.json"),
+                                      label="generated/site-1", metadata=json.dumps({"floor": 2}))
+        r = api["create_scene"].sync_detailed(client=client, body=body)
+    assert r.status_code == 201, r.content
+    scene = r.parsed
+    assert isinstance(scene, models.Scene) and r.headers["location"] == f"/v1/scenes/{scene.id}"
+    assert scene.reference.visit == 0 and scene.reference.has_poses and scene.revisits == 0
+    assert scene.reference.size == Path(pair["reference"]).stat().st_size
+    assert scene.metadata.to_dict() == {"floor": 2} and scene.links.revisits == f"/v1/scenes/{scene.id}/revisits"
+
+    got = api["get_scene"].sync(client=client, scene_id=scene.id)
+    assert isinstance(got, models.Scene) and got.to_dict() == scene.to_dict()
+    listed = api["list_scenes"].sync(client=client, label="generated/site-1", limit=100)
+    assert isinstance(listed, models.SceneList) and [s.id for s in listed.items] == [scene.id]
+
+    d = api["delete_scene"].sync_detailed(client=client, scene_id=scene.id)
+    assert d.status_code == 204
+    gone = api["get_scene"].sync_detailed(client=client, scene_id=scene.id)
+    assert gone.status_code == 404 and isinstance(gone.parsed, models.ProblemDetail)
+    assert gone.parsed.code == "not_found"
+    assert api["list_scenes"].sync(client=client, label="generated/site-1").items == []

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from svc_harness import ROOT, submit, wait_final
+from svc_harness import FAST_CONFIG, ROOT, submit, wait_final
 
 SPEC = ROOT / "openapi" / "openapi.json"
 
@@ -35,9 +35,9 @@ def test_every_error_response_is_problem_json():
                     assert list(resp["content"]) == ["application/problem+json"], (method, path, code)
 
 
-# the operations this contract covers (the jobs API and operations; an operation's name is "METHOD
-# /path"); other routers join here once their operations pass the same run
-COVERED = r"^(GET|POST|DELETE) /(v1/jobs|healthz|readyz|metrics)"
+# the operations this contract covers (the jobs and scenes APIs and operations; an operation's name is
+# "METHOD /path"); other routers join here once their operations pass the same run
+COVERED = r"^(GET|POST|DELETE) /(v1/jobs|v1/scenes|healthz|readyz|metrics)"
 ST_CONFIG = ROOT / "tests" / "service" / "schemathesis.toml"
 SCHEMATHESIS = Path(sys.executable).parent / "schemathesis"
 
@@ -67,18 +67,50 @@ def live(deployment_factory):
     return d
 
 
+def _scene(c, pair) -> str:
+    with open(pair["reference"], "rb") as fh:
+        r = c.post("/v1/scenes", files={"reference": ("reference.ply", fh)}, data={"label": "fuzz/room"})
+    assert r.status_code == 201, r.text
+    return r.json()["id"]
+
+
 @pytest.mark.timeout(600)
-def test_schemathesis_checks_all_is_clean(live, tmp_path):
+def test_schemathesis_checks_all_is_clean(live, pair, tmp_path):
     """Every operation: status codes, content types, headers and bodies as declared, negative data refused
-    (4xx), schema-valid data accepted, auth enforced, unsupported methods 405."""
-    run_schemathesis(live.base_url, live.key, tmp_path)
+    (4xx), schema-valid data accepted, auth enforced, unsupported methods 405. The scene operations run
+    on real scenes (a generated id is only ever 404): one for those that read it or post to it, another
+    for DELETE."""
+    with live.client(live.key) as c:
+        kept, deleted = _scene(c, pair), _scene(c, pair)
+    config = tmp_path / "schemathesis.toml"
+    config.write_text(ST_CONFIG.read_text() + f'''
+[[operations]]
+include-name-regex = "^(GET|POST) /v1/scenes/[{{]scene_id[}}]"
+parameters = {{ scene_id = "{kept}" }}
+
+[[operations]]
+include-name = "DELETE /v1/scenes/{{scene_id}}"
+parameters = {{ scene_id = "{deleted}" }}
+''')
+    report = run_schemathesis(live.base_url, live.key, tmp_path, config=config)
+    spec = json.loads(SPEC.read_text())
+    ops = [f"{m.upper()} {p}" for p, item in spec["paths"].items() for m in item]
+    covered = [o for o in ops if re.match(COVERED, o)]
+    scenes = [o for o in ops if o.split()[1].startswith("/v1/scenes")]
+    assert len(scenes) >= 9 and set(scenes) <= set(covered), (scenes, covered)   # every scenes operation
+    assert f"Selected: {len(covered)}/" in report and f"Tested: {len(covered)}" in report, report[-3000:]
+    with live.client(live.key) as c:  # the run deleted the one scene and left the other whole
+        assert c.get(f"/v1/scenes/{deleted}").status_code == 404
+        r = c.get(f"/v1/scenes/{kept}")
+        assert r.status_code == 200 and r.json()["reference"]["visit"] == 0, r.text
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_schemathesis_on_a_succeeded_job(deployment_factory, pair, tmp_path):
     """The read operations of a real succeeded job (result.json against the Result schema, the file
-    listing, files, the archive, the event stream against its itemSchema) under the same checks."""
+    listing, files, the viewer's previews, the archive, the event stream against its itemSchema) and of a
+    scene with a succeeded revisit (its history, tracked objects and one of them) under the same checks."""
     d = deployment_factory("sqlite")
     d.start_api()
     d.start_worker(concurrency=1)
@@ -87,16 +119,33 @@ def test_schemathesis_on_a_succeeded_job(deployment_factory, pair, tmp_path):
         r = submit(c, pair)
         assert r.status_code == 202, r.text
         jid = r.json()["id"]
+        with open(pair["reference"], "rb") as ref, open(pair["poses"], "rb") as poses:
+            r = c.post("/v1/scenes", files={"reference": ("reference.ply", ref), "poses": ("poses.json", poses)})
+        assert r.status_code == 201, r.text
+        sid = r.json()["id"]
+        with open(pair["rescan"], "rb") as fh:
+            r = c.post(f"/v1/scenes/{sid}/revisits", files={"rescan": ("rescan.ply", fh)},
+                       data={"config": json.dumps(FAST_CONFIG)})
+        assert r.status_code == 202, r.text
         assert wait_final(c, jid)["status"] == "succeeded"
+        assert wait_final(c, r.json()["id"])["status"] == "succeeded"
+        tracked = c.get(f"/v1/scenes/{sid}/objects").json()["items"]
+        assert tracked, "the revisit tracked no object"
     config = tmp_path / "schemathesis.toml"
     config.write_text(ST_CONFIG.read_text() + f'''
 [[operations]]
 include-path-regex = "^/v1/jobs/[{{]job_id[}}]"
 parameters = {{ job_id = "{jid}", path = "changes.ply" }}
+
+[[operations]]
+include-path-regex = "^/v1/scenes/[{{]scene_id[}}]"
+parameters = {{ scene_id = "{sid}", object_id = {tracked[0]["id"]} }}
 ''')
     report = run_schemathesis(d.base_url, key, tmp_path, config=config, max_examples=10,
                               covered=COVERED.replace("(GET|POST|DELETE)", "GET"))
     selected = int(re.search(r"Selected: (\d+)/", report).group(1))
-    assert selected >= 10 and f"Tested: {selected}" in report, report[-3000:]  # /v1/jobs' GETs (7+) and 3 more
-    with d.client(key) as c:  # the job is still there, and whole
+    # /v1/jobs' GETs (8+), /v1/scenes' (5+) and 3 more
+    assert selected >= 16 and f"Tested: {selected}" in report, report[-3000:]
+    with d.client(key) as c:  # the job and the scene are still there, and whole
         assert c.get(f"/v1/jobs/{jid}/result").status_code == 200
+        assert c.get(f"/v1/scenes/{sid}/objects").json()["items"] == tracked
