@@ -528,21 +528,41 @@ class _SideContext:
     def whole_change(self, index: np.ndarray, other_tree: cKDTree, config: ObjectsConfig) -> bool:
         """Is the one-sided object ``points[index]`` something gone (or new) as a whole, seen by the
         other scan? Not when the other scan does not cover its place (``observed_share``), when it
-        is mostly support (``max_support_share``), or when it is a piece cut out of a surface that
-        goes on unchanged (``max_continuation``). other_tree: the other scan's cKDTree."""
+        is mostly support (``max_support_share``), when the floor around it is missing from the other
+        scan too (``floor_observed_share``), or when it is a piece cut out of a surface that goes on
+        unchanged (``max_continuation``). other_tree: the other scan's cKDTree."""
         if config.observed_share > 0 and observed_share(self.points, self.tree, other_tree, index, config) < config.observed_share:
             return False   # the other scan does not cover the place: unobserved, not gone / new
         if self.support[index].mean() > config.max_support_share:
             return False   # mostly floor: floor revealed where something stood, or a gap in it
+        if config.floor_observed_share > 0 and self.floor_observed(index, other_tree, config) < config.floor_observed_share:
+            return False   # the floor around it is missing too: a gap in coverage, not a change
         if config.max_continuation < 1 and self.continuation(index, other_tree, config) > config.max_continuation:
             return False   # a piece cut out of a surface that is still there: a gap, not a change
         return True
 
+    def floor_observed(self, index: np.ndarray, other_tree: cKDTree, config: ObjectsConfig) -> float:
+        """Share of the floor (support points) within ``floor_radius`` of the object ``points[index]``,
+        its own points left out, that the other scan holds too (within ``absent_distance``); 1.0 when
+        fewer than ``floor_min_points`` floor points lie that near."""
+        self._present(other_tree, config)
+        sub = self.points[index][:: max(1, len(index) // 1000)]
+        near = self.tree.query_ball_point(sub, config.floor_radius)
+        ring = np.unique(np.concatenate([np.asarray(n, dtype=np.int64) for n in near])) if len(near) else index[:0]
+        ring = np.setdiff1d(ring, index)
+        ring = ring[self.support[ring]]
+        if len(ring) < config.floor_min_points:
+            return 1.0
+        return float(self.present[ring].mean())
+
+    def _present(self, other_tree: cKDTree, config: ObjectsConfig) -> None:
+        if self.present is None:
+            self.present = np.isfinite(other_tree.query(self.points, distance_upper_bound=config.absent_distance)[0])
+
     def continuation(self, index: np.ndarray, other_tree: cKDTree, config: ObjectsConfig) -> float:
         """Share of a one-sided object's contact with what the other scan still holds that is the
         same surface going on (:func:`continuation_share`)."""
-        if self.present is None:
-            self.present = np.isfinite(other_tree.query(self.points, distance_upper_bound=config.absent_distance)[0])
+        self._present(other_tree, config)
         return continuation_share(self.points, self.normals, self.colors, self.tree, self.support,
                                   self.present, index, 2.5 * self.spacing, max(0.01, 0.5 * self.spacing))
 

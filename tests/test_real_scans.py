@@ -127,7 +127,7 @@ def _one_sided(objects) -> list:
     return [o for o in objects if o.change in ("removed", "added")]
 
 
-OFF = dict(observed_share=0.0, max_continuation=1.0, max_support_share=1.0, drop_support=False)   # the checks off
+OFF = dict(observed_share=0.0, max_continuation=1.0, max_support_share=1.0, floor_observed_share=0.0, drop_support=False)   # the checks off
 
 
 def _extract(ref, ref_col, res, res_col, **config):
@@ -165,6 +165,78 @@ def test_step4_where_the_rescan_ends_nothing_is_removed(crop):
                                           ObjectsConfig(**config)))
     assert found(**OFF)
     assert not found(**{**OFF, "observed_share": 0.5})
+
+
+def _ball_hole(pts, col, centre, radius):
+    """Step 1's detections on the crop against a rescan missing a ball of ``radius`` (m)."""
+    res, res_col = _rescan(pts, col)
+    keep = np.linalg.norm(res - centre, axis=1) > radius
+    res, res_col = res[keep], res_col[keep]
+    det = detect_initial_changes(_scan(pts, col), _scan(res, res_col), _views(pts), DetectionConfig())
+    return res, res_col, det
+
+
+CABINET = 3   # NYU40
+
+
+def test_step4_a_hole_that_takes_the_floor_is_no_removed_object(crop):
+    # a 0.35 m ball missing from the rescan at the foot of the real cabinet: step 1 flags the
+    # piece of cabinet it cut out, whose 0.15 m ring (the intact cabinet just outside the hole)
+    # is observed and whose edge is not mostly the same surface going on; but the hole took
+    # the floor around it too, and taking an object away leaves the floor (real suite: truly
+    # removed objects 0.85-1.00 of the floor within 0.5 m observed; 8 of 25 hole pieces under)
+    pts, col, ins, nyu = crop
+    cabinet = pts[nyu == CABINET]
+    centre = cabinet[np.argmin(np.abs(cabinet[:, 2] - 0.25))]
+    res, res_col, det = _ball_hole(pts, col, centre, 0.35)
+
+    def found(floor_observed_share):
+        config = ObjectsConfig(observed_share=0.5, max_continuation=0.5, floor_observed_share=floor_observed_share)
+        objs = _one_sided(extract_objects(pts, col, det.reference_changed, res, res_col, det.rescan_changed, [],
+                                          config))
+        return [o for o in objs if np.linalg.norm(o.reference.points.mean(0) - centre) < 0.55]
+    assert found(0.0)
+    assert not found(0.85)
+
+
+def test_step4_a_hole_through_the_real_table_continues_it(crop):
+    # a 0.45 m ball missing from the rescan through the real table at 0.5 m: the piece it cuts out
+    # continues into the rest of the table along more of its cut than 0.45 (on the whole real
+    # suite true removals 0.00-0.44, hole pieces that pass the other checks 0.28-0.49)
+    pts, col, ins, nyu = crop
+    table = pts[nyu == TABLE]
+    centre = table[np.argmin(np.abs(table[:, 2] - 0.5))]
+    res, res_col, det = _ball_hole(pts, col, centre, 0.45)
+
+    def found(max_continuation):
+        objs = _one_sided(extract_objects(pts, col, det.reference_changed, res, res_col, det.rescan_changed, [],
+                                          ObjectsConfig(**{**OFF, "max_continuation": max_continuation})))
+        return [o for o in objs if np.linalg.norm(o.reference.points.mean(0) - centre) < 0.65]
+    assert found(0.5)
+    assert not found(0.45)
+
+
+def test_step4_a_removed_real_table_passes_every_check(crop):
+    # the checks against holes and coverage gaps, at their defaults, keep a truly removed table;
+    # it is removed as the real suite removes objects: the floor where it stood is filled (its
+    # instance holds floor-level points at its feet, and taking a table away leaves the floor)
+    from pipeline.evaluation.semireal import floor_fill
+    from pipeline.objects import floor_height
+    pts, col, ins, nyu = crop
+    table = np.bincount(ins[nyu == TABLE]).argmax()
+    gone = ins == table
+    spacing = point_spacing(pts)
+    fill = floor_fill(pts[gone][:, :2], 0.0, spacing)
+    fill[:, 2] = np.median(floor_height(pts)[gone])
+    fill_col = np.tile(np.median(col[nyu == 2], axis=0), (len(fill), 1))
+    res, res_col = _rescan(np.r_[pts[~gone], fill], np.r_[col[~gone], fill_col])
+    det = detect_initial_changes(_scan(pts, col), _scan(res, res_col), _views(pts), DetectionConfig())
+    objs = extract_objects(pts, col, det.reference_changed, res, res_col, det.rescan_changed, [], ObjectsConfig())
+    removed = [o for o in objs if o.change == "removed"]
+    assert len(removed) == 1, [(o.change, o.size if hasattr(o, "size") else None) for o in objs]
+    tree = cKDTree(pts[gone])
+    on_table = np.isfinite(tree.query(removed[0].reference.points, distance_upper_bound=0.02)[0]).mean()
+    assert on_table > 0.9
 
 
 def test_step4_a_gap_in_the_real_floor_is_no_removed_object(crop):
