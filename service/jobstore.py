@@ -8,11 +8,11 @@ Every transition is a conditional UPDATE, so two processes never both win one.
 
 from __future__ import annotations
 
-import re
-from datetime import datetime, timedelta, timezone
+from datetime import datetime, timedelta
 
-from sqlalchemy import and_, func, or_, select, update
+from sqlalchemy import and_, func, select, update
 
+from service import paging
 from service.db import (CANCELLED, FAILED, FINAL_STATES, QUEUED, RUNNING, SUCCEEDED, Job, session_scope, utcnow)
 from service.schemas import Job as JobOut
 
@@ -44,25 +44,6 @@ def get(db_url: str, job_id: str, tenant: str | None = None) -> Job | None:
         return s.scalars(q).first()
 
 
-# a page cursor: the last row's created_at (microseconds since the epoch, UTC) and id. Every string the
-# pattern admits decodes (so the API's schema says exactly which cursors are valid)
-CURSOR_PATTERN = r"^[0-9]{1,16}_[0-9a-f]{32}$"
-_EPOCH = datetime(1970, 1, 1, tzinfo=timezone.utc)
-
-
-def encode_cursor(job: Job) -> str:
-    created = job.created_at if job.created_at.tzinfo else job.created_at.replace(tzinfo=timezone.utc)
-    return f"{(created - _EPOCH) // timedelta(microseconds=1)}_{job.id}"
-
-
-def decode_cursor(cursor: str) -> tuple[datetime, str]:
-    """(created_at, id) of a cursor; ValueError for one that does not match CURSOR_PATTERN."""
-    if not re.fullmatch(CURSOR_PATTERN, cursor):
-        raise ValueError("malformed cursor")
-    micros, jid = cursor.split("_")
-    return _EPOCH + timedelta(microseconds=int(micros)), jid
-
-
 def list_jobs(db_url: str, tenant: str, status: str | None, label: str | None, limit: int,
               cursor: tuple[datetime, str] | None) -> tuple[list[Job], str | None]:
     with session_scope(db_url) as s:
@@ -71,12 +52,7 @@ def list_jobs(db_url: str, tenant: str, status: str | None, label: str | None, l
             q = q.where(Job.status == status)
         if label is not None:
             q = q.where(Job.label == label)
-        if cursor:
-            c_at, c_id = cursor
-            q = q.where(or_(Job.created_at < c_at, and_(Job.created_at == c_at, Job.id < c_id)))
-        rows = list(s.scalars(q.order_by(Job.created_at.desc(), Job.id.desc()).limit(limit + 1)).all())
-    nxt = encode_cursor(rows[limit - 1]) if len(rows) > limit else None
-    return rows[:limit], nxt
+        return paging.page(s, q, Job, limit, cursor)
 
 
 def count_unfinished(db_url: str, tenant: str) -> int:

@@ -18,14 +18,14 @@ from __future__ import annotations
 import fcntl
 import json
 import os
-import re
 import shutil
 import uuid
-from datetime import datetime, timedelta, timezone
+from datetime import datetime
 from pathlib import Path
 
-from sqlalchemy import and_, func, or_, select, update
+from sqlalchemy import func, select, update
 
+from service import paging
 from service.db import QUEUED, RUNNING, SUCCEEDED, Job, Scene, session_scope, utcnow
 from service.storage import Storage, atomic_write_json
 
@@ -70,25 +70,6 @@ def insert(db_url: str, scene: Scene) -> None:
         s.add(scene)
 
 
-# a page cursor: the last row's created_at (microseconds since the epoch, UTC) and id; every string
-# the pattern admits decodes (the API's schema says exactly which cursors are valid)
-CURSOR_PATTERN = r"^[0-9]{1,16}_[0-9a-f]{32}$"
-_EPOCH = datetime(1970, 1, 1, tzinfo=timezone.utc)
-
-
-def encode_cursor(scene: Scene) -> str:
-    created = scene.created_at if scene.created_at.tzinfo else scene.created_at.replace(tzinfo=timezone.utc)
-    return f"{(created - _EPOCH) // timedelta(microseconds=1)}_{scene.id}"
-
-
-def decode_cursor(cursor: str) -> tuple[datetime, str]:
-    """(created_at, id) of a cursor; ValueError for one that does not match CURSOR_PATTERN."""
-    if not re.fullmatch(CURSOR_PATTERN, cursor):
-        raise ValueError("malformed cursor")
-    micros, sid = cursor.split("_")
-    return _EPOCH + timedelta(microseconds=int(micros)), sid
-
-
 def list_scenes(db_url: str, tenant: str, label: str | None, label_prefix: str | None, limit: int,
                 cursor: tuple[datetime, str] | None) -> tuple[list[Scene], str | None]:
     with session_scope(db_url) as s:
@@ -98,12 +79,7 @@ def list_scenes(db_url: str, tenant: str, label: str | None, label_prefix: str |
         if label_prefix:
             esc = label_prefix.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_")
             q = q.where(Scene.label.like(esc + "%", escape="\\"))
-        if cursor:
-            c_at, c_id = cursor
-            q = q.where(or_(Scene.created_at < c_at, and_(Scene.created_at == c_at, Scene.id < c_id)))
-        rows = list(s.scalars(q.order_by(Scene.created_at.desc(), Scene.id.desc()).limit(limit + 1)).all())
-    nxt = encode_cursor(rows[limit - 1]) if len(rows) > limit else None
-    return rows[:limit], nxt
+        return paging.page(s, q, Scene, limit, cursor)
 
 
 def revisits(db_url: str, scene_id: str) -> list[Job]:

@@ -22,7 +22,7 @@ from sqlalchemy.exc import IntegrityError
 from sse_starlette.sse import EventSourceResponse
 
 from pipeline.config import PipelineConfig  # pydantic only: the service imports no other pipeline module
-from service import archives, jobstore, limits, netguard, reconcile, scanfiles
+from service import archives, jobstore, limits, netguard, paging, reconcile, scanfiles
 from service.jsondepth import TooDeep, check_depth
 from service.auth import Caller, current_caller
 from service.db import FINAL_STATES, QUEUED, RUNNING, SUCCEEDED, Job, new_id, session_scope, utcnow
@@ -258,16 +258,11 @@ def list_jobs(request: Request, caller: Annotated[Caller, Depends(current_caller
                                                  "(exact match).")] = None,
               limit: Annotated[int, Query(ge=1, le=MAX_PAGE, description=f"Jobs per page, 1 to {MAX_PAGE} "
                                           "(default 20).")] = 20,
-              cursor: Annotated[str | None, Query(max_length=60, pattern=jobstore.CURSOR_PATTERN, description=(
+              cursor: Annotated[str | None, Query(max_length=60, pattern=paging.CURSOR_PATTERN, description=(
                   "The next_cursor of the previous page (keyset pagination: stable under inserts)."))] = None,
               ) -> JobList:
-    cur = None
-    if cursor:  # the query's pattern admits only decodable cursors; this is the guard behind it
-        try:
-            cur = jobstore.decode_cursor(cursor)
-        except (ValueError, OverflowError):
-            raise Problem(400, "Malformed cursor.", "bad_cursor")
-    rows, nxt = jobstore.list_jobs(request.app.state.settings.db_url, caller.tenant, status, label, limit, cur)
+    rows, nxt = jobstore.list_jobs(request.app.state.settings.db_url, caller.tenant, status, label, limit,
+                                   paging.parse_cursor(cursor))
     return JobList(items=[jobstore.to_out(r) for r in rows], next_cursor=nxt)
 
 

@@ -20,7 +20,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, Response
 from sqlalchemy.exc import IntegrityError
 
-from service import jobstore, netguard, scenestore
+from service import jobstore, netguard, paging, scenestore
 from service.auth import Caller, current_caller
 from service.db import QUEUED, SUCCEEDED, Job, Scene, new_id
 from service.jsondepth import TooDeep, check_depth
@@ -189,16 +189,10 @@ def list_scenes(request: Request, caller: Annotated[Caller, Depends(current_call
                 label_prefix: Annotated[str | None, Query(max_length=500, description="Labels starting with this, "
                                                           "e.g. site-a/.")] = None,
                 limit: Annotated[int, Query(ge=1, le=100)] = 20,
-                cursor: Annotated[str | None, Query(pattern=scenestore.CURSOR_PATTERN, description=(
+                cursor: Annotated[str | None, Query(pattern=paging.CURSOR_PATTERN, description=(
                     "next_cursor of the page before."))] = None) -> SceneList:
-    cur = None
-    if cursor:
-        try:
-            cur = scenestore.decode_cursor(cursor)
-        except Exception:
-            raise Problem(400, "Malformed cursor.", "bad_cursor")
     rows, nxt = scenestore.list_scenes(request.app.state.settings.db_url, caller.tenant, label, label_prefix, limit,
-                                       cur)
+                                       paging.parse_cursor(cursor))
     return SceneList(items=[to_out(r) for r in rows], next_cursor=nxt)
 
 
