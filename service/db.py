@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Iterator
 
 from sqlalchemy import (JSON, Boolean, DateTime, Float, Integer, String, Text, UniqueConstraint, create_engine,
-                        event, Index)
+                        event, Index, select)
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 from sqlalchemy.types import TypeDecorator
@@ -183,6 +183,18 @@ def session_scope(url: str) -> Iterator[Session]:
         raise
     finally:
         session.close()
+
+
+def insert_row(url: str, row: Base) -> None:
+    """Add one new row (a Job, a Scene) in its own transaction; IntegrityError on a unique clash."""
+    with session_scope(url) as s:
+        s.add(row)
+
+
+def by_idempotency_key(url: str, model: type[Base], tenant: str, key: str):
+    """The tenant's ``model`` row (Job, Scene) made with this Idempotency-Key, or None."""
+    with session_scope(url) as s:
+        return s.scalars(select(model).where(model.tenant == tenant, model.idempotency_key == key)).first()
 
 
 def alembic_config(url: str):

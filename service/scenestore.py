@@ -60,16 +60,6 @@ def get(db_url: str, scene_id: str, tenant: str | None = None) -> Scene | None:
         return s.scalars(q).first()
 
 
-def by_idempotency_key(db_url: str, tenant: str, key: str) -> Scene | None:
-    with session_scope(db_url) as s:
-        return s.scalars(select(Scene).where(Scene.tenant == tenant, Scene.idempotency_key == key)).first()
-
-
-def insert(db_url: str, scene: Scene) -> None:
-    with session_scope(db_url) as s:
-        s.add(scene)
-
-
 def list_scenes(db_url: str, tenant: str, label: str | None, label_prefix: str | None, limit: int,
                 cursor: tuple[datetime, str] | None) -> tuple[list[Scene], str | None]:
     with session_scope(db_url) as s:

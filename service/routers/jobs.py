@@ -17,7 +17,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse, Response
 from starlette.responses import MalformedRangeHeader, RangeNotSatisfiable
 from pydantic import ValidationError
-from sqlalchemy import and_, delete, func, or_, select
+from sqlalchemy import and_, delete, func, or_
 from sqlalchemy.exc import IntegrityError
 from sse_starlette.sse import EventSourceResponse
 
@@ -25,7 +25,8 @@ from pipeline.config import PipelineConfig  # pydantic only: the service imports
 from service import archives, jobstore, limits, netguard, paging, reconcile, scanfiles
 from service.jsondepth import TooDeep, check_depth
 from service.auth import Caller, current_caller
-from service.db import FINAL_STATES, QUEUED, RUNNING, SUCCEEDED, Job, new_id, session_scope, utcnow
+from service.db import (FINAL_STATES, QUEUED, RUNNING, SUCCEEDED, Job, by_idempotency_key, insert_row, new_id,
+                        session_scope, utcnow)
 from service.problems import PROBLEM_JSON, Problem
 from service.queue import enqueue_job, enqueue_webhook
 from service.result_schema import ResultV1
@@ -147,7 +148,8 @@ async def _submit(request: Request, caller: Caller, idempotency_key: str | None,
         label = parsed.fields.get("label") or None
 
         if idempotency_key:
-            prior = await run_in_threadpool(_by_idempotency_key, settings.db_url, caller.tenant, idempotency_key)
+            prior = await run_in_threadpool(by_idempotency_key, settings.db_url, Job, caller.tenant,
+                                            idempotency_key)
             if prior is not None:
                 if prior.request_hash != parsed.digest:
                     raise Problem(422, "This Idempotency-Key was used with another payload.", "idempotency_mismatch")
@@ -171,10 +173,11 @@ async def _submit(request: Request, caller: Caller, idempotency_key: str | None,
         job = Job(id=job_id, tenant=caller.tenant, status=QUEUED, label=label, config=config, inputs=inputs,
                   callback_url=callback, idempotency_key=idempotency_key, request_hash=parsed.digest)
         try:
-            await run_in_threadpool(_insert, settings.db_url, job)
+            await run_in_threadpool(insert_row, settings.db_url, job)
         except IntegrityError:  # a concurrent request with the same Idempotency-Key won
             await run_in_threadpool(storage.remove_job, job_id)
-            prior = await run_in_threadpool(_by_idempotency_key, settings.db_url, caller.tenant, idempotency_key)
+            prior = await run_in_threadpool(by_idempotency_key, settings.db_url, Job, caller.tenant,
+                                            idempotency_key)
             if prior is None or prior.request_hash != parsed.digest:
                 raise Problem(422, "This Idempotency-Key was used with another payload.", "idempotency_mismatch")
             return _accepted(prior, replayed=True)
@@ -232,16 +235,6 @@ async def _resend_if_lost(settings, job: Job) -> None:
                                settings.broker_timeout_s + 1)
     except Exception as e:  # the reconciler will see to it
         log.warning("replay: could not check the broker: %s", type(e).__name__, extra={"job_id": job.id})
-
-
-def _by_idempotency_key(db_url: str, tenant: str, key: str) -> Job | None:
-    with session_scope(db_url) as s:
-        return s.scalars(select(Job).where(Job.tenant == tenant, Job.idempotency_key == key)).first()
-
-
-def _insert(db_url: str, job: Job) -> None:
-    with session_scope(db_url) as s:
-        s.add(job)
 
 
 def _withdraw(db_url: str, storage, job_id: str) -> None:

@@ -22,12 +22,11 @@ from sqlalchemy.exc import IntegrityError
 
 from service import jobstore, netguard, paging, scenestore
 from service.auth import Caller, current_caller
-from service.db import QUEUED, SUCCEEDED, Job, Scene, new_id
+from service.db import QUEUED, SUCCEEDED, Job, Scene, by_idempotency_key, insert_row, new_id
 from service.jsondepth import TooDeep, check_depth
 from service.problems import Problem
 from service.queue import enqueue_job
-from service.routers.jobs import (_accepted, _by_idempotency_key, _parse_config, _problems, _resend_if_lost,
-                                  _withdraw)
+from service.routers.jobs import _accepted, _parse_config, _problems, _resend_if_lost, _withdraw
 from service.scene_schemas import (HistoryEntry, PromoteRequest, RevisitForm, Scene as SceneOut, SceneForm,
                                    SceneHistory, SceneList, TrackedObject, TrackedObjectList)
 from service.schemas import Job as JobOut
@@ -145,7 +144,7 @@ async def _create(request: Request, caller: Caller, idempotency_key: str | None)
         config = _parse_config(parsed.fields.get("config", ""))
         meta = _parse_metadata(parsed.fields.get("metadata", ""))
         if idempotency_key:
-            prior = await run_in_threadpool(scenestore.by_idempotency_key, settings.db_url, caller.tenant,
+            prior = await run_in_threadpool(by_idempotency_key, settings.db_url, Scene, caller.tenant,
                                             idempotency_key)
             if prior is not None:
                 if prior.request_hash != parsed.digest:
@@ -167,10 +166,10 @@ async def _create(request: Request, caller: Caller, idempotency_key: str | None)
                       config=config, reference=ref, reference_version=0, references=[{"visit": 0}], visits=0,
                       idempotency_key=idempotency_key, request_hash=parsed.digest)
         try:
-            await run_in_threadpool(scenestore.insert, settings.db_url, scene)
+            await run_in_threadpool(insert_row, settings.db_url, scene)
         except IntegrityError:  # a concurrent request with the same Idempotency-Key won
             await run_in_threadpool(shutil.rmtree, scenestore.scene_dir(storage, scene_id), True)
-            prior = await run_in_threadpool(scenestore.by_idempotency_key, settings.db_url, caller.tenant,
+            prior = await run_in_threadpool(by_idempotency_key, settings.db_url, Scene, caller.tenant,
                                             idempotency_key)
             if prior is None or prior.request_hash != parsed.digest:
                 raise Problem(422, "This Idempotency-Key was used with another payload.", "idempotency_mismatch")
@@ -260,7 +259,8 @@ async def _revisit(request: Request, caller: Caller, scene: Scene, idempotency_k
                 raise Problem(422, f"callback_url refused: {e}.", "bad_callback_url")
         digest = hashlib.sha256(f"{parsed.digest}:scene:{scene.id}".encode()).hexdigest()
         if idempotency_key:
-            prior = await run_in_threadpool(_by_idempotency_key, settings.db_url, caller.tenant, idempotency_key)
+            prior = await run_in_threadpool(by_idempotency_key, settings.db_url, Job, caller.tenant,
+                                            idempotency_key)
             if prior is not None:
                 if prior.request_hash != digest:
                     raise Problem(422, "This Idempotency-Key was used with another payload.", "idempotency_mismatch")
@@ -294,7 +294,8 @@ async def _revisit(request: Request, caller: Caller, scene: Scene, idempotency_k
             await run_in_threadpool(scenestore.insert_revisit, settings.db_url, job)
         except IntegrityError:  # a concurrent request with the same Idempotency-Key won
             await run_in_threadpool(storage.remove_job, job_id)
-            prior = await run_in_threadpool(_by_idempotency_key, settings.db_url, caller.tenant, idempotency_key)
+            prior = await run_in_threadpool(by_idempotency_key, settings.db_url, Job, caller.tenant,
+                                            idempotency_key)
             if prior is None or prior.request_hash != digest:
                 raise Problem(422, "This Idempotency-Key was used with another payload.", "idempotency_mismatch")
             return _accepted(prior, replayed=True)
