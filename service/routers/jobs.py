@@ -58,9 +58,10 @@ def _problems(*codes: int) -> dict:
     return out
 
 
-def _form_schema() -> dict:
-    schema = JobForm.model_json_schema()
-    for name, prop in schema["properties"].items():
+def _form_schema(model=JobForm) -> dict:
+    """openapi_extra for a multipart upload route: ``model``'s fields as the form's schema."""
+    schema = model.model_json_schema()
+    for prop in schema["properties"].values():
         if "anyOf" in prop:  # Optional[...] -> the plain type, optional by not being required
             inner = [p for p in prop.pop("anyOf") if p.get("type") != "null"][0]
             prop.update(inner)
@@ -85,11 +86,39 @@ def _load(request: Request, caller: Caller, job_id: str) -> Job:
     return job
 
 
-def _accepted(job: Job, replayed: bool = False) -> JSONResponse:
-    headers = {"Location": f"/v1/jobs/{job.id}"}
+def _made(out, location: str, status_code: int, replayed: bool = False) -> JSONResponse:
+    """A new (or, replayed, an Idempotency-Key's earlier) resource: its body and Location."""
+    headers = {"Location": location}
     if replayed:
         headers["Idempotent-Replayed"] = "true"
-    return JSONResponse(jobstore.to_out(job).model_dump(mode="json"), status_code=202, headers=headers)
+    return JSONResponse(out.model_dump(mode="json"), status_code=status_code, headers=headers)
+
+
+def _accepted(job: Job, replayed: bool = False) -> JSONResponse:
+    return _made(jobstore.to_out(job), f"/v1/jobs/{job.id}", 202, replayed)
+
+
+def _quota_check(settings, tenant: str):
+    """An async check: 429 too_many_jobs while the tenant has max_queued_per_tenant unfinished jobs."""
+    async def check_quota():
+        if await run_in_threadpool(jobstore.count_unfinished, settings.db_url,
+                                   tenant) >= settings.max_queued_per_tenant:
+            raise Problem(429, f"{settings.max_queued_per_tenant} unfinished jobs already; retry later.",
+                          "too_many_jobs", {"Retry-After": "30"})
+    return check_quota
+
+
+async def _upload_slot(request: Request, run):
+    """``await run()`` holding one of the max_concurrent_uploads slots; 503 too_many_uploads when none is free."""
+    app, settings = request.app, request.app.state.settings
+    if app.state.uploads_in_flight >= settings.max_concurrent_uploads:
+        raise Problem(503, f"{settings.max_concurrent_uploads} uploads are streaming already; retry shortly.",
+                      "too_many_uploads", {"Retry-After": "5", "Connection": "close"})
+    app.state.uploads_in_flight += 1
+    try:
+        return await run()
+    finally:
+        app.state.uploads_in_flight -= 1
 
 
 @router.post("", status_code=202, response_model=JobOut, summary="Submit a job",
@@ -106,25 +135,10 @@ def _accepted(job: Job, replayed: bool = False) -> JSONResponse:
 async def submit_job(request: Request, caller: Annotated[Caller, Depends(current_caller)],
                  idempotency_key: Annotated[str | None, Header(max_length=200, description=(
                      "Same key + same payload returns the same job; same key + other payload: 422."))] = None):
-    app = request.app
-    settings, storage = app.state.settings, app.state.storage
-
-    async def check_quota():
-        if await run_in_threadpool(jobstore.count_unfinished, settings.db_url,
-                                   caller.tenant) >= settings.max_queued_per_tenant:
-            raise Problem(429, f"{settings.max_queued_per_tenant} unfinished jobs already; retry later.",
-                          "too_many_jobs", {"Retry-After": "30"})
-
+    check_quota = _quota_check(request.app.state.settings, caller.tenant)
     if not idempotency_key:  # refuse before the upload (a replay is answered whatever the quota)
         await check_quota()
-    if app.state.uploads_in_flight >= settings.max_concurrent_uploads:
-        raise Problem(503, f"{settings.max_concurrent_uploads} uploads are streaming already; retry shortly.",
-                      "too_many_uploads", {"Retry-After": "5", "Connection": "close"})
-    app.state.uploads_in_flight += 1
-    try:
-        return await _submit(request, caller, idempotency_key, check_quota)
-    finally:
-        app.state.uploads_in_flight -= 1
+    return await _upload_slot(request, lambda: _submit(request, caller, idempotency_key, check_quota))
 
 
 async def _submit(request: Request, caller: Caller, idempotency_key: str | None, check_quota):
@@ -199,19 +213,28 @@ async def _submit(request: Request, caller: Caller, idempotency_key: str | None,
             await run_in_threadpool(shutil.rmtree, staging, True)
 
 
-def _parse_config(text: str) -> dict | None:
-    """The config field: a JSON object the pipeline's model accepts, within the service's bounds; else 422."""
+def _json_object(text: str, field: str) -> dict | None:
+    """A form field holding a JSON object (nested 32 deep at most): None when blank, else 422 bad_<field>."""
     if not text.strip():
         return None
+    code = f"bad_{field}"
     try:
         check_depth(text, 32)
-        config = json.loads(text)
+        value = json.loads(text)
     except TooDeep as e:
-        raise Problem(422, f"config: {e}.", "bad_config")
+        raise Problem(422, f"{field}: {e}.", code)
     except (json.JSONDecodeError, RecursionError) as e:
-        raise Problem(422, f"config is not JSON: {str(e)[:200]}", "bad_config")
-    if not isinstance(config, dict):
-        raise Problem(422, "config must be a JSON object.", "bad_config")
+        raise Problem(422, f"{field} is not JSON: {str(e)[:200]}", code)
+    if not isinstance(value, dict):
+        raise Problem(422, f"{field} must be a JSON object.", code)
+    return value
+
+
+def _parse_config(text: str) -> dict | None:
+    """The config field: a JSON object the pipeline's model accepts, within the service's bounds; else 422."""
+    config = _json_object(text, "config")
+    if config is None:
+        return None
     try:
         model = PipelineConfig.model_validate(config)
     except ValidationError as e:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
-import json
 import logging
 import shutil
 from typing import Annotated
@@ -23,10 +22,10 @@ from sqlalchemy.exc import IntegrityError
 from service import jobstore, netguard, paging, scenestore
 from service.auth import Caller, current_caller
 from service.db import QUEUED, SUCCEEDED, Job, Scene, by_idempotency_key, insert_row, new_id
-from service.jsondepth import TooDeep, check_depth
 from service.problems import Problem
 from service.queue import enqueue_job
-from service.routers.jobs import _accepted, _parse_config, _problems, _resend_if_lost, _withdraw
+from service.routers.jobs import (_accepted, _form_schema, _json_object, _made, _parse_config, _problems,
+                                  _quota_check, _resend_if_lost, _upload_slot, _withdraw)
 from service.scene_schemas import (HistoryEntry, PromoteRequest, RevisitForm, Scene as SceneOut, SceneForm,
                                    SceneHistory, SceneList, TrackedObject, TrackedObjectList)
 from service.schemas import Job as JobOut
@@ -50,22 +49,6 @@ REVISIT_TEXT = {"compare_to": 16, "config": 1 << 20, "callback_url": 2000, "labe
 COMPARE_TO = ("reference", "previous")
 
 
-def _form_schema(model) -> dict:
-    schema = model.model_json_schema()
-    for prop in schema["properties"].values():
-        if "anyOf" in prop:  # Optional[...] -> the plain type, optional by not being required
-            inner = [p for p in prop.pop("anyOf") if p.get("type") != "null"][0]
-            prop.update(inner)
-        prop.pop("default", None)
-        if prop.get("format") == "binary" or prop.get("contentMediaType"):
-            described = {k: prop[k] for k in ("title", "description") if k in prop}
-            prop.clear()
-            prop.update({"type": "string", "format": "binary", **described})
-    schema["additionalProperties"] = False
-    schema.pop("title", None)
-    return {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": schema}}}}
-
-
 def to_out(scene: Scene) -> SceneOut:
     ref = scene.reference or {}
     return SceneOut(
@@ -84,38 +67,12 @@ def _load(request: Request, caller: Caller, scene_id: str) -> Scene:
     return scene
 
 
-async def _upload_slot(request: Request, run):
-    app, settings = request.app, request.app.state.settings
-    if app.state.uploads_in_flight >= settings.max_concurrent_uploads:
-        raise Problem(503, f"{settings.max_concurrent_uploads} uploads are streaming already; retry shortly.",
-                      "too_many_uploads", {"Retry-After": "5", "Connection": "close"})
-    app.state.uploads_in_flight += 1
-    try:
-        return await run()
-    finally:
-        app.state.uploads_in_flight -= 1
-
-
 def _parse_metadata(text: str) -> dict | None:
-    if not text.strip():
-        return None
-    try:
-        check_depth(text, 32)
-        meta = json.loads(text)
-    except TooDeep as e:
-        raise Problem(422, f"metadata: {e}.", "bad_metadata")
-    except (json.JSONDecodeError, RecursionError) as e:
-        raise Problem(422, f"metadata is not JSON: {str(e)[:200]}", "bad_metadata")
-    if not isinstance(meta, dict):
-        raise Problem(422, "metadata must be a JSON object.", "bad_metadata")
-    return meta
+    return _json_object(text, "metadata")
 
 
 def _created(scene: Scene, replayed: bool = False) -> JSONResponse:
-    headers = {"Location": f"/v1/scenes/{scene.id}"}
-    if replayed:
-        headers["Idempotent-Replayed"] = "true"
-    return JSONResponse(to_out(scene).model_dump(mode="json"), status_code=201, headers=headers)
+    return _made(to_out(scene), f"/v1/scenes/{scene.id}", 201, replayed)
 
 
 _IDEMPOTENCY = Header(max_length=200, description="Same key + same payload returns the same resource; same key + "
@@ -220,15 +177,8 @@ def delete_scene(request: Request, scene_id: SceneId, caller: Annotated[Caller, 
                         **_problems(400, 401, 404, 408, 409, 413, 415, 422, 429, 503)})
 async def submit_revisit(request: Request, scene_id: SceneId, caller: Annotated[Caller, Depends(current_caller)],
                          idempotency_key: Annotated[str | None, _IDEMPOTENCY] = None):
-    settings = request.app.state.settings
     scene = await run_in_threadpool(_load, request, caller, scene_id)
-
-    async def check_quota():
-        if await run_in_threadpool(jobstore.count_unfinished, settings.db_url,
-                                   caller.tenant) >= settings.max_queued_per_tenant:
-            raise Problem(429, f"{settings.max_queued_per_tenant} unfinished jobs already; retry later.",
-                          "too_many_jobs", {"Retry-After": "30"})
-
+    check_quota = _quota_check(request.app.state.settings, caller.tenant)
     if not idempotency_key:
         await check_quota()
     return await _upload_slot(request, lambda: _revisit(request, caller, scene, idempotency_key, check_quota))

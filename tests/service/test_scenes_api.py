@@ -78,10 +78,13 @@ def test_scene_resource_tenancy_idempotency_and_problems(svc, pair):
            _revisit(a, sid, pair["rescan"], compare_to="previous"),   # no revisit yet
            a.post(f"/v1/scenes/{sid}/reference", json={"revisit_id": "0" * 32}),
            a.post(f"/v1/scenes/{sid}/reference", json={"revisit_id": "nope"}),
-           a.get(f"/v1/scenes/{sid}/objects/7")]
-    assert [r.status_code for r in bad] == [422, 415, 422, 422, 409, 404, 422, 404]
+           a.get(f"/v1/scenes/{sid}/objects/7"),
+           a.post("/v1/scenes", files={"reference": ("r.ply", body)}, data={"metadata": "{not json"})]
+    assert [r.status_code for r in bad] == [422, 415, 422, 422, 409, 404, 422, 404, 422]
     assert all(r.headers["content-type"].startswith(PROBLEM) for r in bad)
-    assert [r.json()["code"] for r in bad[3:5]] == ["bad_compare_to", "no_previous_visit"]
+    assert [r.json()["code"] for r in bad[2:5]] == ["bad_metadata", "bad_compare_to", "no_previous_visit"]
+    assert bad[2].json()["detail"] == "metadata must be a JSON object."
+    assert bad[8].json()["code"] == "bad_metadata" and bad[8].json()["detail"].startswith("metadata is not JSON: ")
     # a revisit is a job: idempotent per tenant, listed in the history, cancelled like any job
     with open(pair["rescan"], "rb") as fh:
         rescan = fh.read()
