@@ -98,6 +98,16 @@ def _accepted(job: Job, replayed: bool = False) -> JSONResponse:
     return _made(jobstore.to_out(job), f"/v1/jobs/{job.id}", 202, replayed)
 
 
+async def _idempotent_prior(settings, model, tenant: str, key: str, digest: str, raced: bool = False):
+    """The resource (a Job, a Scene) made earlier with this Idempotency-Key, or None; 422
+    idempotency_mismatch when it was made from another payload. ``raced``: our insert lost to a
+    concurrent request with the key, so the winner must be there and match."""
+    prior = await run_in_threadpool(by_idempotency_key, settings.db_url, model, tenant, key)
+    if (prior is None and raced) or (prior is not None and prior.request_hash != digest):
+        raise Problem(422, "This Idempotency-Key was used with another payload.", "idempotency_mismatch")
+    return prior
+
+
 def _quota_check(settings, tenant: str):
     """An async check: 429 too_many_jobs while the tenant has max_queued_per_tenant unfinished jobs."""
     async def check_quota():
@@ -162,11 +172,8 @@ async def _submit(request: Request, caller: Caller, idempotency_key: str | None,
         label = parsed.fields.get("label") or None
 
         if idempotency_key:
-            prior = await run_in_threadpool(by_idempotency_key, settings.db_url, Job, caller.tenant,
-                                            idempotency_key)
+            prior = await _idempotent_prior(settings, Job, caller.tenant, idempotency_key, parsed.digest)
             if prior is not None:
-                if prior.request_hash != parsed.digest:
-                    raise Problem(422, "This Idempotency-Key was used with another payload.", "idempotency_mismatch")
                 await _resend_if_lost(settings, prior)
                 return _accepted(prior, replayed=True)
 
@@ -190,10 +197,7 @@ async def _submit(request: Request, caller: Caller, idempotency_key: str | None,
             await run_in_threadpool(insert_row, settings.db_url, job)
         except IntegrityError:  # a concurrent request with the same Idempotency-Key won
             await run_in_threadpool(storage.remove_job, job_id)
-            prior = await run_in_threadpool(by_idempotency_key, settings.db_url, Job, caller.tenant,
-                                            idempotency_key)
-            if prior is None or prior.request_hash != parsed.digest:
-                raise Problem(422, "This Idempotency-Key was used with another payload.", "idempotency_mismatch")
+            prior = await _idempotent_prior(settings, Job, caller.tenant, idempotency_key, parsed.digest, raced=True)
             return _accepted(prior, replayed=True)
         try:  # bounded: a hung broker (SIGSTOP, a dead link) is answered 503 in time, not after minutes
             await asyncio.wait_for(run_in_threadpool(enqueue_job, settings.broker_url, settings.queue, job_id,

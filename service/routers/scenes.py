@@ -21,11 +21,11 @@ from sqlalchemy.exc import IntegrityError
 
 from service import jobstore, netguard, paging, scenestore
 from service.auth import Caller, current_caller
-from service.db import QUEUED, SUCCEEDED, Job, Scene, by_idempotency_key, insert_row, new_id
+from service.db import QUEUED, SUCCEEDED, Job, Scene, insert_row, new_id
 from service.problems import Problem
 from service.queue import enqueue_job
-from service.routers.jobs import (_accepted, _form_schema, _json_object, _made, _parse_config, _problems,
-                                  _quota_check, _resend_if_lost, _upload_slot, _withdraw)
+from service.routers.jobs import (_accepted, _form_schema, _idempotent_prior, _json_object, _made, _parse_config,
+                                  _problems, _quota_check, _resend_if_lost, _upload_slot, _withdraw)
 from service.scene_schemas import (HistoryEntry, PromoteRequest, RevisitForm, Scene as SceneOut, SceneForm,
                                    SceneHistory, SceneList, TrackedObject, TrackedObjectList)
 from service.schemas import Job as JobOut
@@ -101,11 +101,8 @@ async def _create(request: Request, caller: Caller, idempotency_key: str | None)
         config = _parse_config(parsed.fields.get("config", ""))
         meta = _parse_metadata(parsed.fields.get("metadata", ""))
         if idempotency_key:
-            prior = await run_in_threadpool(by_idempotency_key, settings.db_url, Scene, caller.tenant,
-                                            idempotency_key)
+            prior = await _idempotent_prior(settings, Scene, caller.tenant, idempotency_key, parsed.digest)
             if prior is not None:
-                if prior.request_hash != parsed.digest:
-                    raise Problem(422, "This Idempotency-Key was used with another payload.", "idempotency_mismatch")
                 return _created(prior, replayed=True)
         scene_id = new_id()
         f = parsed.files["reference"]
@@ -126,10 +123,8 @@ async def _create(request: Request, caller: Caller, idempotency_key: str | None)
             await run_in_threadpool(insert_row, settings.db_url, scene)
         except IntegrityError:  # a concurrent request with the same Idempotency-Key won
             await run_in_threadpool(shutil.rmtree, scenestore.scene_dir(storage, scene_id), True)
-            prior = await run_in_threadpool(by_idempotency_key, settings.db_url, Scene, caller.tenant,
-                                            idempotency_key)
-            if prior is None or prior.request_hash != parsed.digest:
-                raise Problem(422, "This Idempotency-Key was used with another payload.", "idempotency_mismatch")
+            prior = await _idempotent_prior(settings, Scene, caller.tenant, idempotency_key, parsed.digest,
+                                            raced=True)
             return _created(prior, replayed=True)
         log.info("scene created", extra={"scene_id": scene_id, "tenant": caller.tenant})
         return _created(scenestore.get(settings.db_url, scene_id))
@@ -209,11 +204,8 @@ async def _revisit(request: Request, caller: Caller, scene: Scene, idempotency_k
                 raise Problem(422, f"callback_url refused: {e}.", "bad_callback_url")
         digest = hashlib.sha256(f"{parsed.digest}:scene:{scene.id}".encode()).hexdigest()
         if idempotency_key:
-            prior = await run_in_threadpool(by_idempotency_key, settings.db_url, Job, caller.tenant,
-                                            idempotency_key)
+            prior = await _idempotent_prior(settings, Job, caller.tenant, idempotency_key, digest)
             if prior is not None:
-                if prior.request_hash != digest:
-                    raise Problem(422, "This Idempotency-Key was used with another payload.", "idempotency_mismatch")
                 await _resend_if_lost(settings, prior)
                 return _accepted(prior, replayed=True)
             await check_quota()
@@ -244,10 +236,7 @@ async def _revisit(request: Request, caller: Caller, scene: Scene, idempotency_k
             await run_in_threadpool(scenestore.insert_revisit, settings.db_url, job)
         except IntegrityError:  # a concurrent request with the same Idempotency-Key won
             await run_in_threadpool(storage.remove_job, job_id)
-            prior = await run_in_threadpool(by_idempotency_key, settings.db_url, Job, caller.tenant,
-                                            idempotency_key)
-            if prior is None or prior.request_hash != digest:
-                raise Problem(422, "This Idempotency-Key was used with another payload.", "idempotency_mismatch")
+            prior = await _idempotent_prior(settings, Job, caller.tenant, idempotency_key, digest, raced=True)
             return _accepted(prior, replayed=True)
         try:
             await asyncio.wait_for(run_in_threadpool(enqueue_job, settings.broker_url, settings.queue, job_id,
