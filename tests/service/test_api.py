@@ -193,6 +193,24 @@ def test_idempotency_key(alice, pair, tmp_path):
     assert c.json()["id"] != a.json()["id"]
 
 
+def test_one_idempotency_key_sent_at_once_makes_one_job(svc, pair):
+    """Requests with one key racing each other: whichever insert wins, every one answers that job
+    (the losers' inserts hit the unique key and replay the winner)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    k = {"Idempotency-Key": f"race-{time.time()}"}
+
+    def one(_):
+        with svc.client(svc.keys["alice"]) as c:
+            return submit(c, pair, headers=k, label="race")
+
+    with ThreadPoolExecutor(6) as pool:
+        answers = list(pool.map(one, range(6)))
+    assert [r.status_code for r in answers] == [202] * 6, [r.text for r in answers]
+    assert len({r.json()["id"] for r in answers}) == 1
+    assert sum(r.headers.get("idempotent-replayed") == "true" for r in answers) == 5
+
+
 def test_list_filters_and_cursor(alice, pair):
     label = f"page-{time.time()}"
     ids = [submit(alice, pair, label=label).json()["id"] for _ in range(3)]
