@@ -8,6 +8,7 @@ import json
 import logging
 import os
 import shutil
+from contextlib import asynccontextmanager
 from datetime import timedelta
 from email.utils import parsedate_to_datetime
 from typing import Annotated, Literal
@@ -108,6 +109,22 @@ async def _idempotent_prior(settings, model, tenant: str, key: str, digest: str,
     return prior
 
 
+class _Staging:
+    def __init__(self, path):
+        self.path, self.committed = path, False
+
+
+@asynccontextmanager
+async def _staged_upload(storage):
+    """A new upload folder (``.path``), removed on the way out unless ``.committed`` (moved into place)."""
+    stage = _Staging(await run_in_threadpool(storage.new_upload_dir))
+    try:
+        yield stage
+    finally:
+        if not stage.committed:
+            await run_in_threadpool(shutil.rmtree, stage.path, True)
+
+
 def _quota_check(settings, tenant: str):
     """An async check: 429 too_many_jobs while the tenant has max_queued_per_tenant unfinished jobs."""
     async def check_quota():
@@ -154,9 +171,8 @@ async def submit_job(request: Request, caller: Annotated[Caller, Depends(current
 async def _submit(request: Request, caller: Caller, idempotency_key: str | None, check_quota):
     app = request.app
     settings, storage = app.state.settings, app.state.storage
-    staging = await run_in_threadpool(storage.new_upload_dir)
-    committed = False
-    try:
+    async with _staged_upload(storage) as stage:
+        staging = stage.path
         parsed = await parse_job_upload(request, staging, settings.max_upload_bytes, settings.body_timeout_s,
                                         settings.body_min_rate)
         for req in ("reference", "rescan"):
@@ -190,7 +206,7 @@ async def _submit(request: Request, caller: Caller, idempotency_key: str | None,
                 inputs[k].update(file=k, kind="rgbd", archive="zip", **unpacked)
         job_id = new_id()
         await run_in_threadpool(storage.commit_upload, staging, job_id)
-        committed = True
+        stage.committed = True
         job = Job(id=job_id, tenant=caller.tenant, status=QUEUED, label=label, config=config, inputs=inputs,
                   callback_url=callback, idempotency_key=idempotency_key, request_hash=parsed.digest)
         try:
@@ -212,9 +228,6 @@ async def _submit(request: Request, caller: Caller, idempotency_key: str | None,
         app.state.metrics.upload_bytes.inc(sum(v["size"] for v in parsed.files.values()))
         log.info("job queued", extra={"job_id": job_id, "tenant": caller.tenant})
         return _accepted(job)
-    finally:
-        if not committed:
-            await run_in_threadpool(shutil.rmtree, staging, True)
 
 
 def _json_object(text: str, field: str) -> dict | None:

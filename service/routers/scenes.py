@@ -25,7 +25,8 @@ from service.db import QUEUED, SUCCEEDED, Job, Scene, insert_row, new_id
 from service.problems import Problem
 from service.queue import enqueue_job
 from service.routers.jobs import (_accepted, _form_schema, _idempotent_prior, _json_object, _made, _parse_config,
-                                  _problems, _quota_check, _resend_if_lost, _upload_slot, _withdraw)
+                                  _problems, _quota_check, _resend_if_lost, _staged_upload, _upload_slot,
+                                  _withdraw)
 from service.scene_schemas import (HistoryEntry, PromoteRequest, RevisitForm, Scene as SceneOut, SceneForm,
                                    SceneHistory, SceneList, TrackedObject, TrackedObjectList)
 from service.schemas import Job as JobOut
@@ -91,9 +92,8 @@ async def create_scene(request: Request, caller: Annotated[Caller, Depends(curre
 
 async def _create(request: Request, caller: Caller, idempotency_key: str | None):
     settings, storage = request.app.state.settings, request.app.state.storage
-    staging = await run_in_threadpool(storage.new_upload_dir)
-    committed = False
-    try:
+    async with _staged_upload(storage) as stage:
+        staging = stage.path
         parsed = await parse_job_upload(request, staging, settings.max_upload_bytes, settings.body_timeout_s,
                                         settings.body_min_rate, SCENE_FILES, SCENE_TEXT)
         if "reference" not in parsed.files:
@@ -115,7 +115,7 @@ async def _create(request: Request, caller: Caller, idempotency_key: str | None)
             dest.parent.mkdir(parents=True, exist_ok=True)
             shutil.move(str(staging), str(dest))
         await run_in_threadpool(commit)
-        committed = True
+        stage.committed = True
         scene = Scene(id=scene_id, tenant=caller.tenant, label=parsed.fields.get("label") or None, meta=meta,
                       config=config, reference=ref, reference_version=0, references=[{"visit": 0}], visits=0,
                       idempotency_key=idempotency_key, request_hash=parsed.digest)
@@ -128,9 +128,6 @@ async def _create(request: Request, caller: Caller, idempotency_key: str | None)
             return _created(prior, replayed=True)
         log.info("scene created", extra={"scene_id": scene_id, "tenant": caller.tenant})
         return _created(scenestore.get(settings.db_url, scene_id))
-    finally:
-        if not committed:
-            await run_in_threadpool(shutil.rmtree, staging, True)
 
 
 @router.get("", response_model=SceneList, summary="The caller's scenes, newest first",
@@ -182,9 +179,8 @@ async def submit_revisit(request: Request, scene_id: SceneId, caller: Annotated[
 async def _revisit(request: Request, caller: Caller, scene: Scene, idempotency_key: str | None, check_quota):
     app = request.app
     settings, storage = app.state.settings, app.state.storage
-    staging = await run_in_threadpool(storage.new_upload_dir)
-    committed = False
-    try:
+    async with _staged_upload(storage) as stage:
+        staging = stage.path
         parsed = await parse_job_upload(request, staging, settings.max_upload_bytes, settings.body_timeout_s,
                                         settings.body_min_rate, REVISIT_FILES, REVISIT_TEXT)
         if "rescan" not in parsed.files:
@@ -228,7 +224,7 @@ async def _revisit(request: Request, caller: Caller, scene: Scene, idempotency_k
                   for k, v in parsed.files.items()}
         job_id = new_id()
         await run_in_threadpool(storage.commit_upload, staging, job_id)
-        committed = True
+        stage.committed = True
         job = Job(id=job_id, tenant=caller.tenant, status=QUEUED, label=parsed.fields.get("label") or scene.label,
                   config=config, inputs=inputs, callback_url=callback, idempotency_key=idempotency_key,
                   request_hash=digest, scene_id=scene.id, compare_to=compare_to, baseline=baseline)
@@ -250,9 +246,6 @@ async def _revisit(request: Request, caller: Caller, scene: Scene, idempotency_k
         app.state.metrics.upload_bytes.inc(sum(v["size"] for v in parsed.files.values()))
         log.info("revisit queued", extra={"job_id": job_id, "scene_id": scene.id, "tenant": caller.tenant})
         return _accepted(jobstore.get(settings.db_url, job_id))
-    finally:
-        if not committed:
-            await run_in_threadpool(shutil.rmtree, staging, True)
 
 
 @router.get("/{scene_id}/history", response_model=SceneHistory, summary="Every revisit in order, with its summary",

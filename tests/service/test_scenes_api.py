@@ -85,6 +85,7 @@ def test_scene_resource_tenancy_idempotency_and_problems(svc, pair):
     assert [r.json()["code"] for r in bad[2:5]] == ["bad_metadata", "bad_compare_to", "no_previous_visit"]
     assert bad[2].json()["detail"] == "metadata must be a JSON object."
     assert bad[8].json()["code"] == "bad_metadata" and bad[8].json()["detail"].startswith("metadata is not JSON: ")
+    assert not list((svc.data_dir / "uploads").iterdir())   # every refused upload's staging removed
     # a revisit is a job: idempotent per tenant, listed in the history, cancelled like any job
     with open(pair["rescan"], "rb") as fh:
         rescan = fh.read()
