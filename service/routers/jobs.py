@@ -125,6 +125,17 @@ async def _staged_upload(storage):
             await run_in_threadpool(shutil.rmtree, stage.path, True)
 
 
+async def _callback_url(settings, fields: dict) -> str | None:
+    """The callback_url form field: None when blank, 422 bad_callback_url when netguard refuses it."""
+    callback = fields.get("callback_url") or None
+    if callback:
+        try:
+            await run_in_threadpool(netguard.check_url, callback, settings.webhook_allow_private)
+        except netguard.UnsafeURL as e:
+            raise Problem(422, f"callback_url refused: {e}.", "bad_callback_url")
+    return callback
+
+
 def _quota_check(settings, tenant: str):
     """An async check: 429 too_many_jobs while the tenant has max_queued_per_tenant unfinished jobs."""
     async def check_quota():
@@ -179,12 +190,7 @@ async def _submit(request: Request, caller: Caller, idempotency_key: str | None,
             if req not in parsed.files:
                 raise Problem(422, f"The file {req!r} is required.", "missing_field", field=req)
         config = _parse_config(parsed.fields.get("config", ""))
-        callback = parsed.fields.get("callback_url") or None
-        if callback:
-            try:
-                await run_in_threadpool(netguard.check_url, callback, settings.webhook_allow_private)
-            except netguard.UnsafeURL as e:
-                raise Problem(422, f"callback_url refused: {e}.", "bad_callback_url")
+        callback = await _callback_url(settings, parsed.fields)
         label = parsed.fields.get("label") or None
 
         if idempotency_key:

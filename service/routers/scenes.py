@@ -19,14 +19,14 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, Response
 from sqlalchemy.exc import IntegrityError
 
-from service import jobstore, netguard, paging, scenestore
+from service import jobstore, paging, scenestore
 from service.auth import Caller, current_caller
 from service.db import QUEUED, SUCCEEDED, Job, Scene, insert_row, new_id
 from service.problems import Problem
 from service.queue import enqueue_job
-from service.routers.jobs import (_accepted, _form_schema, _idempotent_prior, _json_object, _made, _parse_config,
-                                  _problems, _quota_check, _resend_if_lost, _staged_upload, _upload_slot,
-                                  _withdraw)
+from service.routers.jobs import (_accepted, _callback_url, _form_schema, _idempotent_prior, _json_object, _made,
+                                  _parse_config, _problems, _quota_check, _resend_if_lost, _staged_upload,
+                                  _upload_slot, _withdraw)
 from service.scene_schemas import (HistoryEntry, PromoteRequest, RevisitForm, Scene as SceneOut, SceneForm,
                                    SceneHistory, SceneList, TrackedObject, TrackedObjectList)
 from service.schemas import Job as JobOut
@@ -192,12 +192,7 @@ async def _revisit(request: Request, caller: Caller, scene: Scene, idempotency_k
         config = _parse_config(parsed.fields.get("config", ""))
         if config is None:
             config = scene.config
-        callback = parsed.fields.get("callback_url") or None
-        if callback:
-            try:
-                await run_in_threadpool(netguard.check_url, callback, settings.webhook_allow_private)
-            except netguard.UnsafeURL as e:
-                raise Problem(422, f"callback_url refused: {e}.", "bad_callback_url")
+        callback = await _callback_url(settings, parsed.fields)
         digest = hashlib.sha256(f"{parsed.digest}:scene:{scene.id}".encode()).hexdigest()
         if idempotency_key:
             prior = await _idempotent_prior(settings, Job, caller.tenant, idempotency_key, digest)

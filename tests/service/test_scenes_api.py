@@ -79,12 +79,14 @@ def test_scene_resource_tenancy_idempotency_and_problems(svc, pair):
            a.post(f"/v1/scenes/{sid}/reference", json={"revisit_id": "0" * 32}),
            a.post(f"/v1/scenes/{sid}/reference", json={"revisit_id": "nope"}),
            a.get(f"/v1/scenes/{sid}/objects/7"),
-           a.post("/v1/scenes", files={"reference": ("r.ply", body)}, data={"metadata": "{not json"})]
-    assert [r.status_code for r in bad] == [422, 415, 422, 422, 409, 404, 422, 404, 422]
+           a.post("/v1/scenes", files={"reference": ("r.ply", body)}, data={"metadata": "{not json"}),
+           _revisit(a, sid, pair["rescan"], callback_url="ftp://example")]
+    assert [r.status_code for r in bad] == [422, 415, 422, 422, 409, 404, 422, 404, 422, 422]
     assert all(r.headers["content-type"].startswith(PROBLEM) for r in bad)
     assert [r.json()["code"] for r in bad[2:5]] == ["bad_metadata", "bad_compare_to", "no_previous_visit"]
     assert bad[2].json()["detail"] == "metadata must be a JSON object."
     assert bad[8].json()["code"] == "bad_metadata" and bad[8].json()["detail"].startswith("metadata is not JSON: ")
+    assert bad[9].json()["code"] == "bad_callback_url"
     assert not list((svc.data_dir / "uploads").iterdir())   # every refused upload's staging removed
     # a revisit is a job: idempotent per tenant, listed in the history, cancelled like any job
     with open(pair["rescan"], "rb") as fh:
