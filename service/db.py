@@ -191,6 +191,15 @@ def insert_row(url: str, row: Base) -> None:
         s.add(row)
 
 
+def get_row(url: str, model: type[Base], row_id: str, tenant: str | None = None):
+    """The ``model`` row (Job, Scene) with this id, or None; with ``tenant``, only that tenant's."""
+    with session_scope(url) as s:
+        q = select(model).where(model.id == row_id)
+        if tenant is not None:
+            q = q.where(model.tenant == tenant)
+        return s.scalars(q).first()
+
+
 def by_idempotency_key(url: str, model: type[Base], tenant: str, key: str):
     """The tenant's ``model`` row (Job, Scene) made with this Idempotency-Key, or None."""
     with session_scope(url) as s:

@@ -13,7 +13,8 @@ from datetime import datetime, timedelta
 from sqlalchemy import and_, func, select, update
 
 from service import paging
-from service.db import (CANCELLED, FAILED, FINAL_STATES, QUEUED, RUNNING, SUCCEEDED, Job, session_scope, utcnow)
+from service.db import (CANCELLED, FAILED, FINAL_STATES, QUEUED, RUNNING, SUCCEEDED, Job, get_row, session_scope,
+                        utcnow)
 from service.schemas import Job as JobOut
 
 
@@ -37,11 +38,7 @@ def to_out(job: Job) -> JobOut:
 
 
 def get(db_url: str, job_id: str, tenant: str | None = None) -> Job | None:
-    with session_scope(db_url) as s:
-        q = select(Job).where(Job.id == job_id)
-        if tenant is not None:
-            q = q.where(Job.tenant == tenant)
-        return s.scalars(q).first()
+    return get_row(db_url, Job, job_id, tenant)
 
 
 def list_jobs(db_url: str, tenant: str, status: str | None, label: str | None, limit: int,

@@ -26,7 +26,7 @@ from pathlib import Path
 from sqlalchemy import func, select, update
 
 from service import paging
-from service.db import QUEUED, RUNNING, SUCCEEDED, Job, Scene, session_scope, utcnow
+from service.db import QUEUED, RUNNING, SUCCEEDED, Job, Scene, get_row, session_scope, utcnow
 from service.storage import Storage, atomic_write_json
 
 
@@ -53,11 +53,7 @@ def links(scene_id: str) -> dict:
 
 
 def get(db_url: str, scene_id: str, tenant: str | None = None) -> Scene | None:
-    with session_scope(db_url) as s:
-        q = select(Scene).where(Scene.id == scene_id)
-        if tenant is not None:
-            q = q.where(Scene.tenant == tenant)
-        return s.scalars(q).first()
+    return get_row(db_url, Scene, scene_id, tenant)
 
 
 def list_scenes(db_url: str, tenant: str, label: str | None, label_prefix: str | None, limit: int,
