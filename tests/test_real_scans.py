@@ -168,12 +168,19 @@ def test_step4_where_the_rescan_ends_nothing_is_removed(crop):
 
 
 def _ball_hole(pts, col, centre, radius):
-    """Step 1's detections on the crop against a rescan missing a ball of ``radius`` (m)."""
+    """A function of ObjectsConfig keyword values: the removed (added) objects step 4 reports
+    within ``radius + 0.2`` m of ``centre`` when the rescan of the crop misses a ball of
+    ``radius`` (m) there (step 1 run once, on the default detection)."""
     res, res_col = _rescan(pts, col)
     keep = np.linalg.norm(res - centre, axis=1) > radius
     res, res_col = res[keep], res_col[keep]
     det = detect_initial_changes(_scan(pts, col), _scan(res, res_col), _views(pts), DetectionConfig())
-    return res, res_col, det
+
+    def found(**config):
+        objs = _one_sided(extract_objects(pts, col, det.reference_changed, res, res_col, det.rescan_changed, [],
+                                          ObjectsConfig(**config)))
+        return [o for o in objs if np.linalg.norm(o.reference.points.mean(0) - centre) < radius + 0.2]
+    return found
 
 
 CABINET = 3   # NYU40
@@ -188,15 +195,9 @@ def test_step4_a_hole_that_takes_the_floor_is_no_removed_object(crop):
     pts, col, ins, nyu = crop
     cabinet = pts[nyu == CABINET]
     centre = cabinet[np.argmin(np.abs(cabinet[:, 2] - 0.25))]
-    res, res_col, det = _ball_hole(pts, col, centre, 0.35)
-
-    def found(floor_observed_share):
-        config = ObjectsConfig(observed_share=0.5, max_continuation=0.5, floor_observed_share=floor_observed_share)
-        objs = _one_sided(extract_objects(pts, col, det.reference_changed, res, res_col, det.rescan_changed, [],
-                                          config))
-        return [o for o in objs if np.linalg.norm(o.reference.points.mean(0) - centre) < 0.55]
-    assert found(0.0)
-    assert not found(0.85)
+    found = _ball_hole(pts, col, centre, 0.35)
+    assert found(observed_share=0.5, max_continuation=0.5, floor_observed_share=0.0)
+    assert not found(observed_share=0.5, max_continuation=0.5, floor_observed_share=0.85)
 
 
 def test_step4_a_hole_through_the_real_table_continues_it(crop):
@@ -206,14 +207,9 @@ def test_step4_a_hole_through_the_real_table_continues_it(crop):
     pts, col, ins, nyu = crop
     table = pts[nyu == TABLE]
     centre = table[np.argmin(np.abs(table[:, 2] - 0.5))]
-    res, res_col, det = _ball_hole(pts, col, centre, 0.45)
-
-    def found(max_continuation):
-        objs = _one_sided(extract_objects(pts, col, det.reference_changed, res, res_col, det.rescan_changed, [],
-                                          ObjectsConfig(**{**OFF, "max_continuation": max_continuation})))
-        return [o for o in objs if np.linalg.norm(o.reference.points.mean(0) - centre) < 0.65]
-    assert found(0.5)
-    assert not found(0.45)
+    found = _ball_hole(pts, col, centre, 0.45)
+    assert found(**{**OFF, "max_continuation": 0.5})
+    assert not found(**{**OFF, "max_continuation": 0.45})
 
 
 def test_step4_a_removed_real_table_passes_every_check(crop):
