@@ -8,7 +8,10 @@ Builds the tests' semi-real visits of a real ScanNet room (tests/scene_visits.py
 visit1.ply) and a revisit of a scene made from reference.ply (visit1.ply again), after one revisit
 that fills the scene's reference cache. Job time: the worker's time on the job (started_at to
 finished_at of the job resource: both scans loaded, every stage, the result written). Prints one
-JSON line: per kind the job times, their median, and the revisit's median as a share of the pair's.
+JSON line: per kind the job times, their median, and the revisit's median as a share of the pair's;
+per kind the median seconds of each pipeline stage (result.json's ``timings_s``) and the median
+time of the job outside the pipeline (job time - pipeline total: progress writes, result files,
+previews, finishing).
 """
 
 from __future__ import annotations
@@ -77,17 +80,26 @@ def main(argv=None) -> int:
 
                 first = revisit()   # fills the scene's reference cache
                 times = {"pair": [], "revisit": []}
+                stages = {"pair": [], "revisit": []}   # the pipeline's own seconds per stage (result.json)
                 summaries = set()
                 for _ in range(args.repeat):
                     for kind, fn in (("pair", pair), ("revisit", revisit)):
                         j = fn()
                         times[kind].append(round(_seconds(j), 2))
+                        stages[kind].append(c.get(f"/v1/jobs/{j['id']}/result").json()["timings_s"])
                         summaries.add(json.dumps(j["summary"], sort_keys=True))
         med = {k: statistics.median(v) for k, v in times.items()}
+        # per kind, the median of each stage's seconds, and the job's time outside the pipeline
+        # (reading the job, progress writes, result and preview files, finishing): job - pipeline
+        stage_med = {k: {s: round(statistics.median(t.get(s, 0.0) for t in v), 3) for s in v[0]}
+                     for k, v in stages.items()}
+        outside = {k: round(statistics.median(a - t["total"] for a, t in zip(times[k], stages[k])), 3)
+                   for k in times}
         line = {"room": "scene0005_00 (tests/scene_visits.py)", "repeat": args.repeat,
                 "first_revisit_s": round(_seconds(first), 2), "pair_s": times["pair"], "revisit_s": times["revisit"],
                 "pair_median_s": med["pair"], "revisit_median_s": med["revisit"],
                 "revisit_share_of_pair": round(med["revisit"] / med["pair"], 3),
+                "pipeline_median_s": stage_med, "outside_pipeline_median_s": outside,
                 "same_summary": len(summaries) == 1, "cpus": os.cpu_count(),
                 "load_avg_1m": round(os.getloadavg()[0], 2)}
         print(json.dumps(line))
