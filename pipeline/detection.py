@@ -118,10 +118,13 @@ def seen_mask(points: np.ndarray, depths: list[np.ndarray], cameras: list[Camera
 def detect_initial_changes(reference: Scan, rescan: Scan, cameras: list[Camera],
                            config: DetectionConfig | None = None,
                            progress: Callable[[float], None] | None = None,
-                           depths: tuple[list[np.ndarray], list[np.ndarray]] | None = None) -> InitialDetections:
+                           depths: tuple[list[np.ndarray], list[np.ndarray]] | None = None,
+                           coverage: float | None = None) -> InitialDetections:
     """Step 1 on two aligned scans seen from ``cameras`` (see module docstring).
 
     ``depths`` may pass pre-rendered (reference, rescan) depth lists; else they are rendered.
+    ``coverage`` may pass :func:`reference_coverage` of this reference, these cameras and its
+    depths (it depends on the reference alone: a scene caches it); else it is computed.
     ``progress`` receives the fraction of this step done.
     """
     config = config or DetectionConfig()
@@ -154,12 +157,19 @@ def detect_initial_changes(reference: Scan, rescan: Scan, cameras: list[Camera],
     tolerance = surface_gap_tolerance(reference.points, rescan.points, ref_tree, res_tree, config)
     ref_changed = changed_scan_points(reference, ref_tree, res_tree, ref_det, tolerance, config)
     res_changed = changed_scan_points(rescan, res_tree, ref_tree, res_det, tolerance, config)
-    sample = reference.points[np.random.default_rng(0).permutation(len(reference.points))[:20000]]
-    coverage = float(seen_mask(sample, d_s, cameras, 3 * reference.spacing + 0.01).mean())
+    if coverage is None:
+        coverage = reference_coverage(reference, d_s, cameras)
     if progress:
         progress(1.0)
     return InitialDetections(reference.points[ref_changed], rescan.points[res_changed], ref_changed, res_changed,
                              threshold, int(pooled.size), changed_px, coverage, tolerance)
+
+
+def reference_coverage(reference: Scan, depths: list[np.ndarray], cameras: list[Camera]) -> float:
+    """Share of the reference's points (a seeded 20k-point sample) that some view sees in its
+    ``depths`` (:func:`seen_mask`, within 3 spacings + 1 cm): ``InitialDetections.coverage``."""
+    sample = reference.points[np.random.default_rng(0).permutation(len(reference.points))[:20000]]
+    return float(seen_mask(sample, depths, cameras, 3 * reference.spacing + 0.01).mean())
 
 
 GAP_SAMPLE = 20000   # points per side on which the point-to-scan distances are measured

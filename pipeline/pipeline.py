@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 
 from .alignment import Alignment, UpEstimate, align_scans, rotation_onto, unit_spacing, up_from_poses
 from .config import PipelineConfig
-from .detection import detect_initial_changes, render_depths
+from .detection import detect_initial_changes, reference_coverage, render_depths
 from .errors import InputError
 from .features import get_descriptor
 from .io import frame_views, load_scan, load_transform, thin_points, transform_points
@@ -316,8 +316,11 @@ class _Run:
         depths = self._once("render", render)
 
         def detect():
+            coverage = self._reference_product(   # the share of the reference the views see
+                "coverage", lambda: reference_coverage(self.ref, depths[0], self.cameras), framed=True,
+                when=self.pose_source == "generated")
             initial = detect_initial_changes(self.ref, self.res, self.cameras, self.cfg.detection,
-                                             self.prog.report, depths=depths)
+                                             self.prog.report, depths=depths, coverage=coverage)
             if initial.valid_pixels == 0:
                 raise InputError("poses: no view sees both scans (the scans do not overlap in any view)",
                                  "poses_see_nothing")
@@ -340,14 +343,16 @@ class _Run:
         def run():
             cfg, initial = self.cfg, self.initial()
             eyes = np.array([c.center for c in self.cameras])
-            thinned = [thin_points(scan.points, scan.colors, cfg.descriptor.voxel_size) for scan in (self.ref, self.res)]
+            ref_thinned = self._reference_product("thinned", lambda: thin_points(
+                self.ref.points, self.ref.colors, cfg.descriptor.voxel_size), framed=True)
+            thinned = [ref_thinned, thin_points(self.res.points, self.res.colors, cfg.descriptor.voxel_size)]
             # one descriptor for both scans (one that normalises by the room gives both one frame)
-            descriptor = get_descriptor(cfg.descriptor).with_frame(thinned[0][0], thinned[1][0])
+            base = get_descriptor(cfg.descriptor)
+            descriptor = base.with_frame(thinned[0][0], thinned[1][0])
             context = descriptor.context_radius   # None: the whole scan is context
-            sides = []
-            self.described_points = 0   # points the descriptor ran on, both sides (for s per 100k points)
-            dets = (initial.reference_points, initial.rescan_points)
-            for k, ((pts, cols), det_pts) in enumerate(zip(thinned, dets)):
+
+            def describe(k, pts, cols, det_pts):
+                """(Described, points the descriptor ran on) of side k (0 reference, 1 rescan)."""
                 keep = np.ones(len(pts), dtype=bool)
                 if cfg.registration.match_region == "detections":   # each side near its own detections
                     dist = np.full(len(pts), np.inf)
@@ -359,18 +364,16 @@ class _Run:
                         pts, keep = pts[crop], keep[crop]
                         cols = cols[crop] if cols is not None else None
                 if not keep.any():   # nothing detected on this side (a pair without change): no matches
-                    sides.append(Described(pts[:0], np.zeros((0, 1), dtype=np.float32)))
-                    self.prog.report(0.5 * (k + 1))
-                    continue
+                    return Described(pts[:0], np.zeros((0, 1), dtype=np.float32)), 0
                 normals = oriented_normals(pts, cfg.descriptor.normal_radius, eyes)
                 # the rescan of a descriptor that is not rotation invariant: also turned about the
                 # vertical through its region's centre, one description per turn
                 n_views = descriptor.yaw_views if k == 1 else 1
                 turns = yaw_turns(n_views, pts[keep].mean(axis=0)) if n_views > 1 else np.eye(4)[None]
-                descs = []
+                descs, ran = [], 0
                 for j, g in enumerate(turns):
                     moved_pts = transform_points(g, pts)
-                    self.described_points += descriptor.points_run(moved_pts, keep)
+                    ran += descriptor.points_run(moved_pts, keep)
                     if j == 0:
                         # the building (floor, walls...) never moves: out of the matching, where the
                         # descriptor tells it (the network still sees it as context)
@@ -382,10 +385,24 @@ class _Run:
                     descs.append(desc[keep])
                     self.prog.report(0.5 * (k + (j + 1) / len(turns)))
                 if len(turns) == 1:
-                    sides.append(Described(pts[keep], descs[0]))
-                else:
-                    sides.append(Described(pts[keep], np.stack(descs), turns))
-            return sides
+                    return Described(pts[keep], descs[0]), ran
+                return Described(pts[keep], np.stack(descs), turns), ran
+
+            # the reference's side depends on the reference alone (a scene caches it) when it is
+            # described whole (match_region 'scene', not near the detections), in a frame of its
+            # own (the descriptor's frame is not the two scans' joint one) and seen from its own
+            # generated views (the normals face them)
+            alone = (cfg.registration.match_region == "scene" and descriptor is base
+                     and self.pose_source == "generated")
+            (ref_pts, ref_cols), (res_pts, res_cols) = thinned
+            ref_side, ref_ran = self._reference_product(
+                "descriptors", lambda: describe(0, ref_pts, ref_cols, initial.reference_points), framed=True,
+                when=alone)
+            self.prog.report(0.5)
+            res_side, res_ran = describe(1, res_pts, res_cols, initial.rescan_points)
+            self.prog.report(1.0)
+            self.described_points = ref_ran + res_ran   # points the descriptor ran on (for s per 100k points)
+            return [ref_side, res_side]
         return self._once("descriptors", run, needs=[self.initial])
 
     def registration(self):

@@ -33,20 +33,81 @@ def _comparable(d: dict) -> dict:
     return d
 
 
+# what a default run stores: every product but the reference's descriptors (by default each side
+# is described near its own detections, which the rescan decides: pipeline/reference.py)
+DEFAULT_PRODUCTS = ["coverage", "depths", "scan", "supervoxels", "thinned", "up", "views"]
+
+
+def _stages(ref, res, cache=None, config=None):
+    """The stages of one run (pipeline.pipeline._Run), to compare at full precision. The
+    alignment is off: Open3D's ICP is not reproducible to the last bit from run to run (two
+    uncached runs of one pair differ by ~1e-16 in the rescan's pose; result.json's rounding hides
+    it), while every other stage is, so that the cache's exactness can be tested bit for bit."""
+    from pipeline.pipeline import _as_config, _Progress, _Run
+    cfg = _as_config({**(config or {}), "alignment": {"mode": "off"}})
+    run = _Run(ref, res, None, cfg, _Progress(None), None, cache)
+    run.method("ours")
+    return run
+
+
+def _assert_same_stages(a, b):
+    """Every stage two runs share is equal to the last bit: the reference in the working frame,
+    the views, step 1 (all of InitialDetections, coverage included), the supervoxels, both
+    sides' descriptors, step 2's transforms, step 3's labels."""
+    from dataclasses import fields
+    for name in ("points", "colors", "normals"):
+        np.testing.assert_array_equal(getattr(a.ref, name), getattr(b.ref, name))
+    assert a.ref.spacing == b.ref.spacing
+    np.testing.assert_array_equal(a.to_work, b.to_work)
+    assert len(a.cameras) == len(b.cameras)
+    for ca, cb in zip(a.cameras, b.cameras):
+        np.testing.assert_array_equal(ca.camera_to_world, cb.camera_to_world)
+    for da, db in zip(a._cache["render"][0], b._cache["render"][0]):
+        np.testing.assert_array_equal(da, db)
+    ia, ib = a.initial(), b.initial()
+    for f in fields(ia):
+        va, vb = getattr(ia, f.name), getattr(ib, f.name)
+        if isinstance(va, np.ndarray):
+            np.testing.assert_array_equal(va, vb)
+        else:
+            assert va == vb, f.name
+    for sa, sb in zip(a.supervoxels(), b.supervoxels()):
+        np.testing.assert_array_equal(sa.labels, sb.labels)
+        np.testing.assert_array_equal(sa.edges, sb.edges)
+    for sa, sb in zip(a.descriptors(), b.descriptors()):
+        np.testing.assert_array_equal(sa.points, sb.points)
+        np.testing.assert_array_equal(sa.descriptors, sb.descriptors)
+    assert a.described_points == b.described_points
+    (ta, _), (tb, _) = a.registration(), b.registration()
+    assert len(ta) == len(tb)
+    for x, y in zip(ta, tb):
+        np.testing.assert_array_equal(x.matrix, y.matrix)
+    for la, lb in zip(a._cache["optimization:ours"], b._cache["optimization:ours"]):
+        np.testing.assert_array_equal(la, lb)
+
+
 @needs_data
 def test_cached_run_gives_the_uncached_result(visits, tmp_path):
     from pipeline import detect_changes
     from pipeline.reference import DEPENDS, ReferenceCache
     folder, _ = visits
     ref, res = folder / "reference.ply", folder / "visit1.ply"
+    assert set(DEFAULT_PRODUCTS) == set(DEPENDS) - {"descriptors"}
     plain = detect_changes(ref, res).to_dict()
     cold = ReferenceCache.for_file(tmp_path / "cache", ref)
     first = detect_changes(ref, res, reference_cache=cold).to_dict()
-    assert cold.hits == [] and sorted(cold.stored) == sorted(DEPENDS)
+    assert cold.hits == [] and sorted(cold.stored) == DEFAULT_PRODUCTS
     warm = ReferenceCache.for_file(tmp_path / "cache", ref)
     second = detect_changes(ref, res, reference_cache=warm).to_dict()
-    assert sorted(warm.hits) == sorted(DEPENDS) and warm.stored == []
-    assert second["inputs"]["reference_cache"]["reused"] == sorted(DEPENDS)
+    assert sorted(warm.hits) == DEFAULT_PRODUCTS and warm.stored == []
+    assert second["inputs"]["reference_cache"]["reused"] == DEFAULT_PRODUCTS
+    # stage by stage, at full precision (result.json rounds): a cold and a warm run are an uncached one
+    plain_stages = _stages(ref, res)
+    _assert_same_stages(plain_stages, _stages(ref, res))   # the comparison can tell (the pipeline is exact)
+    for _ in ("cold", "warm"):
+        exact = ReferenceCache.for_file(tmp_path / "exact", ref)
+        _assert_same_stages(plain_stages, _stages(ref, res, exact))
+    assert sorted(exact.hits) == DEFAULT_PRODUCTS
     assert plain["objects"], "the visit's moved object is found"
     assert _comparable(first) == _comparable(plain)
     assert _comparable(second) == _comparable(plain)
@@ -54,6 +115,71 @@ def test_cached_run_gives_the_uncached_result(visits, tmp_path):
     other = ReferenceCache.for_file(tmp_path / "cache", ref)
     detect_changes(ref, res, config={"supervoxels": {"seed_resolution": 0.25}}, reference_cache=other)
     assert "supervoxels" in other.stored and "depths" in other.hits
+
+
+@needs_data
+def test_reference_descriptors_cached_where_they_depend_on_the_reference_alone(visits, tmp_path):
+    """With match_region 'scene' and FPFH the reference's side of the matching depends on the
+    reference alone: two rescans give it bit for bit, and a scene caches it; by default (near
+    each side's detections) it depends on the rescan, and is not cached."""
+    from pipeline import detect_changes
+    from pipeline.io import thin_points
+    from pipeline.reference import ReferenceCache
+    folder, _ = visits
+    ref = folder / "reference.ply"
+    scene = {"registration": {"match_region": "scene"}}
+    one, three = _stages(ref, folder / "visit1.ply", config=scene), _stages(ref, folder / "visit3.ply", config=scene)
+    a, b = one.descriptors()[0], three.descriptors()[0]
+    np.testing.assert_array_equal(a.points, b.points)
+    np.testing.assert_array_equal(a.descriptors, b.descriptors)
+    # the whole thinned reference, not its detections' region
+    assert len(a.points) == len(thin_points(one.ref.points, one.ref.colors, one.cfg.descriptor.voxel_size)[0])
+    res = folder / "visit1.ply"
+    for k in ("cold", "warm"):
+        cache = ReferenceCache.for_file(tmp_path / "cache", ref)
+        _assert_same_stages(one, _stages(ref, res, cache, config=scene))
+        assert "descriptors" in (cache.stored if k == "cold" else cache.hits)
+    # through detect_changes, as a scene's revisit runs it
+    first = detect_changes(ref, res, config=scene, reference_cache=ReferenceCache.for_file(tmp_path / "e2e", ref))
+    second = detect_changes(ref, res, config=scene, reference_cache=ReferenceCache.for_file(tmp_path / "e2e", ref))
+    assert "descriptors" in second.inputs["reference_cache"]["reused"]
+    assert _comparable(second.to_dict()) == _comparable(first.to_dict())
+    # by default the reference's side is described near its own detections, which the rescan decides
+    default = ReferenceCache.for_file(tmp_path / "default", ref)
+    a = _stages(ref, folder / "visit1.ply", default).descriptors()[0]
+    b = _stages(ref, folder / "visit3.ply").descriptors()[0]
+    assert len(a.points) != len(b.points) or not np.array_equal(a.points, b.points)
+    assert "descriptors" not in default.stored and "thinned" in default.stored
+
+
+def test_cache_entries_round_trip_and_fail_soft(tmp_path):
+    """An entry gives back what was stored (arrays equal, same dtype and shape, writable; a write
+    changes the process's copy, not the file); a truncated or foreign file is a miss."""
+    from pipeline.config import PipelineConfig
+    from pipeline.reference import ReferenceCache
+    rng = np.random.default_rng(0)
+    value = (np.eye(4), [rng.random((240, 320)).astype(np.float32), np.full((3, 5), np.inf, np.float32)],
+             {"n": 3, "f": 0.125, "ints": np.arange(7, dtype=np.int64), "empty": np.zeros((0, 3))},
+             np.asfortranarray(rng.random((4, 6))), rng.random((10, 3))[::2])
+    cfg = PipelineConfig()
+    cache = ReferenceCache(tmp_path / "c", "digest")
+    cache.put("depths", cfg, value)
+    got = ReferenceCache(tmp_path / "c", "digest").get("depths", cfg)
+    flat_a = [value[0], *value[1], value[2]["ints"], value[2]["empty"], value[3], value[4]]
+    flat_b = [got[0], *got[1], got[2]["ints"], got[2]["empty"], got[3], got[4]]
+    for x, y in zip(flat_a, flat_b):
+        assert x.dtype == y.dtype and x.shape == y.shape
+        np.testing.assert_array_equal(x, y)
+    assert got[2]["n"] == 3 and got[2]["f"] == 0.125
+    got[1][0][0, 0] = -1.0   # writable, copy-on-write
+    again = ReferenceCache(tmp_path / "c", "digest").get("depths", cfg)
+    assert again[1][0][0, 0] == value[1][0][0, 0]
+    (path,) = (tmp_path / "c").glob("depths-*.pkl")
+    data = path.read_bytes()
+    for broken in (data[: len(data) // 2], b"", b"not an entry at all" * 10):
+        path.write_bytes(broken)
+        fresh = ReferenceCache(tmp_path / "c", "digest")
+        assert fresh.get("depths", cfg) is None and fresh.hits == []
 
 
 def _ocm(*args, check=True):
@@ -73,7 +199,7 @@ def test_scene_cli_history_tracks_and_promote(visits, tmp_path):
         r = _ocm("revisit", scene, folder / f"visit{k}.ply")
         assert f"visit {k} (against visit 0" in r.stdout
         if k > 1:   # the reference's own work comes from the cache
-            assert "reused: depths, scan, supervoxels, up, views" in r.stdout
+            assert "reused: coverage, depths, scan, supervoxels, thinned, up, views" in r.stdout
     h = json.loads(_ocm("history", scene, "--json").stdout)
     assert [v["visit"] for v in h["visits"]] == [1, 2, 3]
     s1, s2, s3 = (v["summary"] for v in h["visits"])
