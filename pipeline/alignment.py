@@ -12,7 +12,11 @@ their static majority:
 ``refine``
     robust point-to-plane ICP (Open3D, Tukey kernel) from the current pose, twice (coarse,
     then fine correspondence distance). The Tukey kernel gives zero weight to residuals
-    beyond its width, so moved furniture does not pull the fit. A refinement that moves no
+    beyond its width, so moved furniture does not pull the fit. Then the *polish*: the fine
+    distance once more with a kernel as wide as the coarse distance, so that every surface
+    within reach counts by its area (walls and floor most), not only the closest-fitting ones
+    (on the real revisits the structure RMS drops by up to 0.2 cm, towards the best rigid fit
+    of the labelled structure). A refinement that moves no
     point of the scan by more than ``keep_motion``, or that does not lower the truncated
     point-to-plane cost (residuals capped at ``tight_distance``) of the current pose, is not
     applied: scans that already agree within noise keep the identity exactly.
@@ -20,13 +24,16 @@ their static majority:
     the coarse ICP from the current pose; when it reaches ``agree_overlap`` with a
     correction of at most ``agree_motion`` / ``agree_rotation_deg`` at the rescan's centroid,
     the scans already agree: the fine ICP runs and its pose is kept as in ``refine`` (cheap:
-    two ICP runs on 5 cm voxels). Otherwise a global search the changes cannot fool: both
-    scans are levelled by their up directions (:func:`estimate_up`), yaw hypotheses come from
+    a few ICP runs on 5 cm voxels; the coarse runs on ``screen_points`` against the reference
+    on 10 cm voxels). Otherwise a global search the changes cannot fool: both
+    scans are levelled by their up directions (:func:`estimate_up`; the reference's up is also
+    tried for the rescan when the two differ, :func:`_up_candidates`), yaw hypotheses come from
     the dominant wall directions of each (a room's walls give its yaw modulo 90 degrees), the
     translation of each hypothesis from the peak of the 3D cross-correlation of the two
     occupancy grids (FFT); the best distinct hypotheses (and Open3D's FPFH + RANSAC when they
-    are poor) are screened by one coarse ICP each, the one with the largest overlap wins (the
-    current pose wins within ``prefer_margin``) and is refined.
+    are unclear, :func:`_needs_fallback`) are screened by one coarse ICP each, the one with the
+    largest overlap wins (the current pose wins within ``prefer_margin``) and is refined (fine
+    run, polish).
 
 Overlap is the share of one scan's voxel points on surfaces that are not horizontal (walls,
 furniture sides: a floor overlaps under any slide along it) with a point of the other within
@@ -71,7 +78,8 @@ class Alignment:
         that a margin of 0.25 or more counts fully).
     up_reference : :class:`UpEstimate` of the reference (always estimated); up_rescan : the
         rescan's, in its own frame (only when the global search ran, else None).
-    seconds : time the stage took; candidates : (method, overlap) of every pose compared.
+    seconds : time the stage took; candidates : (method, overlap) of every pose compared;
+    search_seconds : time of the global search within it (None when it did not run).
     """
 
     matrix: np.ndarray
@@ -85,6 +93,7 @@ class Alignment:
     up_rescan: "UpEstimate | None" = None
     seconds: float = 0.0
     candidates: list = field(default_factory=list)
+    search_seconds: float | None = None
 
     def to_dict(self) -> dict:
         """``inputs.alignment`` of result.json (matrix row-major)."""
@@ -168,6 +177,13 @@ def voxel_cloud(points: np.ndarray, voxel: float, max_points: int, normal_radius
     return pcd
 
 
+def _mm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a @ b`` for a (N, K) ``a`` and a (K, M) or (K,) ``b``, without BLAS: OpenBLAS threads these
+    thin products, which on a loaded 2-core machine made them 20 times slower (14 ms for a
+    (200, 3) x (3, 2500) product; the up estimate took 0.27 s instead of 0.03 s)."""
+    return np.einsum("ij,jk->ik", a, b) if b.ndim == 2 else np.einsum("ij,j->i", a, b)
+
+
 def transform_rigid(m: np.ndarray, points: np.ndarray) -> np.ndarray:
     """(N, 3) points moved by the 4x4 ``m``."""
     return np.einsum("ij,nj->ni", m[:3, :3], points) + m[:3, 3]
@@ -187,7 +203,7 @@ def overlap_share(ref_tree: cKDTree, res_tree: cKDTree, ref_probe: np.ndarray, r
     moved by ``m``'s inverse instead of rebuilding a tree); ``ref_probe`` (P, 3) holds only
     non-horizontal reference points, ``res_probe`` (Q, 3) with its unit normals (Q, 3) all kinds.
     """
-    keep = np.abs((res_probe_normals @ m[:3, :3].T) @ up) < max_up_cos
+    keep = np.abs(_mm(_mm(res_probe_normals, m[:3, :3].T), up)) < max_up_cos
     d_res, _ = ref_tree.query(transform_rigid(m, res_probe[keep]), distance_upper_bound=distance)
     d_ref, _ = res_tree.query(transform_rigid(np.linalg.inv(m), ref_probe), distance_upper_bound=distance)
     share_res = float(np.isfinite(d_res).mean()) if len(d_res) else 0.0
@@ -209,15 +225,16 @@ def rotation_angle_deg(m: np.ndarray) -> float:
 
 
 def robust_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, init: np.ndarray,
-               cfg: AlignmentConfig, scales: tuple[float, ...] = (1.0, 0.5)) -> tuple[np.ndarray, float, float]:
+               cfg: AlignmentConfig, scales: tuple[float, ...] = (1.0, 0.5),
+               kernel: float | None = None) -> tuple[np.ndarray, float, float]:
     """Tukey-robust point-to-plane ICP of ``source`` (rescan) onto ``target`` (reference, with
     normals) from ``init``: one run per scale s, at correspondence distance s x ``icp_distance``
-    and kernel width s x ``tukey_k`` (default: coarse, then fine). Returns (4x4, fitness,
-    inlier RMSE m) of the last run."""
+    and kernel width s x ``tukey_k`` (default: coarse, then fine), or ``kernel`` (m) when given.
+    Returns (4x4, fitness, inlier RMSE m) of the last run."""
     m = np.asarray(init, dtype=np.float64)
     res = None
     for scale in scales:
-        est = _REG.TransformationEstimationPointToPlane(_REG.TukeyLoss(k=cfg.tukey_k * scale))
+        est = _REG.TransformationEstimationPointToPlane(_REG.TukeyLoss(k=kernel or cfg.tukey_k * scale))
         res = _REG.registration_icp(source, target, cfg.icp_distance * scale, m, est,
                                     _REG.ICPConvergenceCriteria(relative_fitness=1e-5, relative_rmse=1e-5,
                                                                 max_iteration=cfg.icp_iterations))
@@ -259,13 +276,13 @@ def _normal_axes(normals: np.ndarray, weights_cos: float) -> list[np.ndarray]:
     for _ in range(6):
         if alive.sum() < 0.03 * len(n):
             break
-        dots = np.abs(probe @ n[alive].T)                 # (P, A)
+        dots = np.abs(_mm(probe, n[alive].T))             # (P, A)
         best = int(np.argmax((dots > weights_cos).sum(axis=1)))
-        sel = np.abs(n @ probe[best]) > weights_cos
+        sel = np.abs(_mm(n, probe[best])) > weights_cos
         sel &= alive
         if sel.sum() < 0.03 * len(n):
             break
-        s = n[sel] * np.sign(n[sel] @ probe[best])[:, None]
+        s = n[sel] * np.sign(_mm(n[sel], probe[best]))[:, None]
         axis = s.mean(axis=0)
         out.append(axis / np.linalg.norm(axis))
         alive &= ~sel
@@ -299,10 +316,10 @@ def estimate_up(points: np.ndarray, normals: np.ndarray | None = None, voxel: fl
             axes.append(a)
     scores = []
     for axis in axes:
-        par = np.abs(nrm @ axis) > np.cos(np.radians(20))
+        par = np.abs(_mm(nrm, axis)) > np.cos(np.radians(20))
         for sign in (1.0, -1.0):
             u = sign * axis
-            h = pts @ u
+            h = _mm(pts, u)
             lo, hi = np.percentile(h, [0.5, 99.5])
             if hi - lo < 1e-6:
                 scores.append((0.0, u, 0.0))
@@ -327,7 +344,7 @@ def estimate_up(points: np.ndarray, normals: np.ndarray | None = None, voxel: fl
         return UpEstimate(np.array([0.0, 0.0, 1.0]), "default", 0.0)
     u = refine_axis(nrm, u)
     # the floor itself: a plane fitted (RANSAC, 2 cm) to the parallel-normal points of its layer
-    near = (np.abs(pts @ u - floor_h) < 0.08) & (np.abs(nrm @ u) > np.cos(np.radians(20)))
+    near = (np.abs(_mm(pts, u) - floor_h) < 0.08) & (np.abs(_mm(nrm, u)) > np.cos(np.radians(20)))
     if near.sum() >= 100:
         o3d.utility.random.seed(0)
         plane, inl = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[near])).segment_plane(0.02, 3, 300)
@@ -343,10 +360,10 @@ def refine_axis(normals: np.ndarray, u: np.ndarray, angles_deg=(10.0, 5.0, 3.0))
     each of ``angles_deg`` of it in turn (sign kept): the normal clusters are 15 degrees wide,
     the floor, table tops and ceiling agree much closer."""
     for a in angles_deg:
-        sel = normals[np.abs(normals @ u) > np.cos(np.radians(a))]
+        sel = normals[np.abs(_mm(normals, u)) > np.cos(np.radians(a))]
         if len(sel) < 10:
             break
-        w, v = np.linalg.eigh(sel.T @ sel)
+        w, v = np.linalg.eigh(_mm(sel.T, sel))
         new = v[:, -1] * np.sign(v[:, -1] @ u)
         u = new / np.linalg.norm(new)
     return u
@@ -467,9 +484,9 @@ def structure_hypotheses(ref_xyz: np.ndarray, ref_normals: np.ndarray, res_xyz: 
     (reference's minus rescan's, plus k x 90 deg; :func:`wall_yaws`) and its translations from
     the occupancy correlation (:class:`OccupancyCorrelator`). (N, 3) points and unit normals."""
     ra, rb = rotation_onto(up_ref, np.array([0, 0, 1.0])), rotation_onto(up_res, np.array([0, 0, 1.0]))
-    pa, pb = ref_xyz @ ra.T, res_xyz @ rb.T
-    ya = wall_yaws(pa, ref_normals @ ra.T, cfg.wall_peaks)
-    yb = wall_yaws(pb, res_normals @ rb.T, cfg.wall_peaks)
+    pa, pb = _mm(ref_xyz, ra.T), _mm(res_xyz, rb.T)
+    ya = wall_yaws(pa, _mm(ref_normals, ra.T), cfg.wall_peaks)
+    yb = wall_yaws(pb, _mm(res_normals, rb.T), cfg.wall_peaks)
     yaws: list[float] = []
     for a in ya:
         for b in yb:
@@ -484,7 +501,7 @@ def structure_hypotheses(ref_xyz: np.ndarray, ref_normals: np.ndarray, res_xyz: 
     out = []
     for y in yaws:
         rz = _yaw_matrix(y)
-        for t in corr.translations(pb @ rz.T, top=cfg.translations_per_yaw):
+        for t in corr.translations(_mm(pb, rz.T), top=cfg.translations_per_yaw):
             m = np.eye(4)
             m[:3, :3] = ra.T @ rz @ rb
             m[:3, 3] = ra.T @ t
@@ -544,9 +561,13 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
 
     src = res.select_by_index(subsample(len(res_xyz), cfg.icp_points).tolist())
     screen = res.select_by_index(subsample(len(res_xyz), cfg.screen_points).tolist())
+    # the target of the screening ICP runs (10 cm correspondences): the reference on a grid twice
+    # as coarse, normals averaged; a quarter of the points to search makes each run 2-3 times faster
+    ref_coarse = ref.voxel_down_sample(2 * cfg.voxel)
+    ref_coarse.normalize_normals()
     ref_tree, res_tree = cKDTree(ref_xyz), cKDTree(res_xyz)
     up_ref = up_reference or estimate_up(ref_xyz, np.asarray(ref.normals))
-    ref_side = np.nonzero(np.abs(np.asarray(ref.normals) @ up_ref.vector) < 0.5)[0]
+    ref_side = np.nonzero(np.abs(_mm(np.asarray(ref.normals), up_ref.vector)) < 0.5)[0]
     ref_probe = ref_xyz[ref_side[subsample(len(ref_side), cfg.probe_points)]]
     res_pick = subsample(len(res_xyz), 2 * cfg.probe_points)
     res_probe, res_probe_normals = res_xyz[res_pick], np.asarray(res.normals)[res_pick]
@@ -578,8 +599,11 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
         return Alignment(eye, "off", "off", fit, rmse, ov_eye, _confidence(ov_eye, cfg), up_ref,
                          seconds=time.perf_counter() - t0)
 
-    # the coarse ICP run first; its fine run only where the pose will be kept or refined anyway
-    m_icp, _, _ = robust_icp(src, ref, eye, cfg, scales=(1.0,))
+    # the coarse ICP run first; its fine run only where the pose will be kept or refined anyway.
+    # auto: on the screening points and the coarse target, as the global hypotheses are (it only
+    # has to tell whether the scans agree; 0.25-0.6 s less on the real revisits, which mostly do not)
+    m_icp, _, _ = (robust_icp(screen, ref_coarse, eye, cfg, scales=(1.0,)) if cfg.mode == "auto"
+                   else robust_icp(src, ref, eye, cfg, scales=(1.0,)))
     centre = res_xyz.mean(axis=0)
     shift = float(np.linalg.norm(transform_rigid(m_icp, centre[None])[0] - centre))
     small = shift <= cfg.agree_motion and rotation_angle_deg(m_icp) <= cfg.agree_rotation_deg
@@ -591,26 +615,29 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
     candidates = [("icp", m_icp, ov_icp)]
     margin = 1.0
     up_res = None
+    search_s = None
     if cfg.mode == "auto" and not agree:
+        ts = time.perf_counter()
         up_res = estimate_up(res_xyz, np.asarray(res.normals))
-        hyps = structure_hypotheses(ref_xyz, np.asarray(ref.normals), res_xyz, np.asarray(res.normals),
-                                    up_ref.vector, up_res.vector, cfg)
+        hyps = []
+        for up_b in _up_candidates(up_res.vector, up_ref.vector):
+            hyps += structure_hypotheses(ref_xyz, np.asarray(ref.normals), res_xyz, np.asarray(res.normals),
+                                         up_ref.vector, up_b, cfg)
         scored = sorted(((overlap(h), h) for h in hyps), key=lambda s: -s[0])
         picked: list[np.ndarray] = []
         for _, h in scored:      # the best distinct hypotheses, screened by one coarse ICP each
             if len(picked) < cfg.refine_hypotheses and not any(_same_pose(h, g, res_xyz) for g in picked):
                 picked.append(h)
         for h in picked:
-            m, _, _ = robust_icp(screen, ref, h, cfg, scales=(1.0,))
+            m, _, _ = robust_icp(screen, ref_coarse, h, cfg, scales=(1.0,))
             candidates.append(("structure+icp", m, overlap(m)))
-        best_global = max((c[2] for c in candidates[1:]), default=0.0)
-        if best_global < cfg.agree_overlap:
-            m, _, _ = robust_icp(screen, ref, fpfh_ransac(ref, res, cfg), cfg, scales=(1.0,))
+        if _needs_fallback([c for c in candidates[1:]], res_xyz, cfg):
+            m, _, _ = robust_icp(screen, ref_coarse, fpfh_ransac(ref, res, cfg), cfg, scales=(1.0,))
             candidates.append(("fpfh-ransac+icp", m, overlap(m)))
         candidates.sort(key=lambda c: -c[2])
         if candidates[0][0] != "icp" or not fine:    # the winner refined like an agreeing pose is
-            name, m0, _ = candidates[0]
-            m, _, _ = robust_icp(src, ref, m0, cfg, scales=(1.0, 0.5) if name != "icp" else (0.5,))
+            name, m0, _ = candidates[0]   # every candidate had its coarse ICP: the fine run is left
+            m, _, _ = robust_icp(src, ref, m0, cfg, scales=(0.5,))
             candidates[0] = (name, m, overlap(m))
         candidates.sort(key=lambda c: -c[2])
         # the current pose wins when it is as good (symmetric rooms)
@@ -621,7 +648,15 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
         other = [c for c in candidates[1:] if not _same_pose(c[1], best[1], res_xyz, tol=0.3)]
         if other:
             margin = float(np.clip((1.0 - other[0][2] / max(best[2], 1e-9)) / 0.25, 0.0, 1.0))
+        search_s = time.perf_counter() - ts
     name, m, ov = candidates[0]
+    # the polish: the fine correspondences again with a kernel as wide as the coarse distance, so
+    # that every surface within reach counts by its area (walls and floor most) rather than only
+    # the closest-fitting ones. On the real revisits it lowers the structure RMS by up to 0.2 cm
+    # (scene0000_00/02 3.08 -> 2.97 cm, scene0006_01/02 2.98 -> 2.77 cm), towards the best rigid fit
+    # of the labelled structure itself; moved furniture beyond the fine distance still has no pull.
+    m = robust_icp(src, ref, m, cfg, scales=(0.5,), kernel=cfg.icp_distance)[0]
+    ov = overlap(m)
     if name == "icp" and (max_motion(m, res_xyz) <= cfg.keep_motion or fit_cost(m) >= fit_cost(eye)):
         name, m, ov = "identity", eye, ov_eye   # a refinement that fits no closer is not applied
     fit, rmse = fit_stats(m)
@@ -632,7 +667,32 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
                          f"alignment found, need {100 * cfg.min_overlap:.0f} %); are they scans of one scene?",
                          "alignment_failed")
     return Alignment(m, cfg.mode, name, fit, rmse, ov, conf, up_ref, up_res,
-                     time.perf_counter() - t0, [(c[0], round(c[2], 3)) for c in candidates])
+                     time.perf_counter() - t0, [(c[0], round(c[2], 3)) for c in candidates], search_s)
+
+
+def _up_candidates(up_res: np.ndarray, up_ref: np.ndarray, tol_deg: float = 10.0) -> list[np.ndarray]:
+    """The rescan's up directions to search under: its own estimate, and the reference's up
+    (the same vector in the rescan's frame) when the two differ by more than ``tol_deg``: scans
+    from gravity-aware devices share their up, and a rescan's floor estimate can pick a wall
+    (seen on a real ScanNet rescan turned by a random offset: 90 deg off, the search then failed)."""
+    out = [up_res]
+    if np.degrees(np.arccos(np.clip(up_res @ up_ref, -1.0, 1.0))) > tol_deg:
+        out.append(up_ref)
+    return out
+
+
+def _needs_fallback(candidates: list, pts: np.ndarray, cfg: AlignmentConfig) -> bool:
+    """Whether FPFH + RANSAC should run after the structure hypotheses ((method, 4x4, overlap)
+    each): not when one reaches ``agree_overlap``, nor when the best reaches ``min_overlap`` with
+    every distinct other at most 75 % of its overlap (the search found one clear pose; on the real
+    revisit scene0001_00/01, overlap 0.47, the fallback cost 1-1.4 s and found the same pose)."""
+    if not candidates:
+        return True
+    best = max(candidates, key=lambda c: c[2])
+    if best[2] >= cfg.agree_overlap:
+        return False
+    others = [c[2] for c in candidates if not _same_pose(c[1], best[1], pts, tol=0.3)]
+    return best[2] < cfg.min_overlap or (bool(others) and max(others) > 0.75 * best[2])
 
 
 def _same_pose(a: np.ndarray, b: np.ndarray, pts: np.ndarray, tol: float = 0.1) -> bool:

@@ -78,6 +78,7 @@ def test_scans_that_agree_keep_the_identity(synth_scans):
     assert al.method == "identity"
     assert np.array_equal(al.matrix, np.eye(4))
     assert al.overlap > 0.8 and al.confidence == 1.0
+    assert al.search_seconds is None          # no global search was needed
 
 
 def test_residual_misalignment_is_refined_and_off_keeps_it(synth_scans):
@@ -100,6 +101,7 @@ def test_turned_synthetic_pair_is_found_by_auto(synth_scans):
     moved = transform_points(np.linalg.inv(true), res.points)
     al = align_scans(ref.points, moved, AlignmentConfig())
     assert al.method != "icp"
+    assert 0 < al.search_seconds <= al.seconds
     t_err, r_err = _error(al.matrix, true, ref.points)
     assert t_err < 0.05 and r_err < 2.0, (t_err, r_err)
     with pytest.raises(InputError) as exc:   # refine alone cannot get there, and says so
@@ -303,6 +305,63 @@ def test_half_room_change_still_aligns_on_the_static_part():
     al = align_scans(ref_pts, moved, AlignmentConfig())
     t_err, r_err = _error(al.matrix, true, ref_pts)
     assert t_err < 0.03 and r_err < 0.5, (t_err, r_err)
+
+
+@pytest.mark.shared_data
+def test_rescan_whose_floor_estimate_picks_a_wall_is_still_aligned():
+    """scene0006_02 moved by this offset (the 24th of ``ocm bench --suite align``'s seeded offsets):
+    its own up estimate is a wall, 90 deg off; the search also tries the reference's up (scans of
+    gravity-aware devices share it). Before, only FPFH + RANSAC found it, in 3.4-4.4 s."""
+    a, _, sem_a, _ = _real("scene0006_01")
+    b, _, sem_b, _ = _real("scene0006_02")
+    off = np.eye(4)
+    off[:3, :3] = Rotation.from_rotvec([0.021726, 0.038959, -2.755489]).as_matrix()
+    off[:3, 3] = [-0.495632, 1.44451, 0.365506]
+    moved = transform_points(np.linalg.inv(off), b)
+    stored = align_scans(a, b, AlignmentConfig())
+    al = align_scans(a, moved, AlignmentConfig())
+    assert al.method == "structure+icp", al.candidates
+    t_err, r_err = _error(al.matrix, stored.matrix @ off, b)
+    assert t_err < 0.05 and r_err < 2.0, (t_err, r_err)
+    rms, walls = structure_agreement(a, sem_a, moved, sem_b, al.matrix)
+    assert rms < 0.03 and walls > 0.5, (rms, walls)
+
+
+def test_fpfh_fallback_runs_only_when_the_structure_search_is_unclear():
+    from pipeline.alignment import _needs_fallback
+    cfg = AlignmentConfig()
+    pts = np.random.default_rng(0).uniform(-3, 3, (500, 3))
+    here, there, far = np.eye(4), _rigid(0.0, [0.05, 0, 0]), _rigid(90.0, [1.0, 0, 0])
+    assert not _needs_fallback([("s", here, 0.7), ("s", far, 0.65)], pts, cfg)        # agrees
+    assert not _needs_fallback([("s", here, 0.47), ("s", far, 0.17)], pts, cfg)       # one clear pose
+    assert not _needs_fallback([("s", here, 0.47), ("s", there, 0.46), ("s", far, 0.2)], pts, cfg)  # a copy
+    assert _needs_fallback([("s", here, 0.47), ("s", far, 0.40)], pts, cfg)           # two close poses
+    assert _needs_fallback([("s", here, 0.30), ("s", far, 0.10)], pts, cfg)           # too little overlap
+    assert _needs_fallback([], pts, cfg)
+
+
+def test_einsum_products_match_matmul():
+    from pipeline.alignment import _mm
+    rng = np.random.default_rng(1)
+    a, b, v = rng.normal(size=(50, 3)), rng.normal(size=(3, 7)), rng.normal(size=3)
+    assert np.allclose(_mm(a, b), a @ b) and np.allclose(_mm(a, v), a @ v)
+
+
+@pytest.mark.shared_data
+def test_real_revisit_structure_is_near_its_best_rigid_fit():
+    """scene0000_00/02: the best rigid fit of the labelled structure itself has 2.92 cm RMS; the
+    polish (fine ICP with a kernel as wide as the coarse distance) brings ours from 3.08-3.12 to
+    2.97 cm."""
+    from pipeline.evaluation.alignbench import _reference_structure, _structure_residuals, best_structure_fit
+    a, _, sem_a, _ = _real("scene0000_00")
+    b, _, sem_b, _ = _real("scene0000_02")
+    al = align_scans(a, b, AlignmentConfig())
+    ref_struct, res_struct = _reference_structure(a, sem_a), b[np.isin(sem_b, STRUCTURE)]
+    ours = np.sqrt(np.mean(_structure_residuals(ref_struct, res_struct, al.matrix)[0] ** 2))
+    best = np.sqrt(np.mean(_structure_residuals(ref_struct, res_struct,
+                                                best_structure_fit(ref_struct, res_struct, al.matrix))[0] ** 2))
+    assert best <= ours + 1e-4           # the fit minimises the very figure
+    assert ours < best + 0.0012, (ours, best)
 
 
 @pytest.mark.shared_data

@@ -9,8 +9,12 @@ default config), and, with ``detect=True``, on the detection that follows:
     no ground-truth transform: a pair succeeds when the structure (NYU40 wall, floor, ceiling) of
     both scans agrees after alignment: point-to-plane RMS <= 3 cm over the rescan's structure
     points that have reference structure within 10 cm, and at least half of its wall points have
-    (a wrong turn of a room keeps its floor in place). With ``detect``: the share of structure
-    points inside reported objects (target <= 1 %).
+    (a wrong turn of a room keeps its floor in place). Reported with it, to tell misalignment
+    from scans that disagree: the distribution of the |residuals| (median, 90th percentile,
+    share beyond 3 cm, RMS of the best 90 %) and the RMS of the best rigid fit of the labelled
+    structure itself near the found pose (:func:`best_structure_fit`; the lowest the criterion's
+    RMS can get, which the alignment, never seeing labels, can only approach). With ``detect``:
+    the share of structure points inside reported objects (target <= 1 %).
 ``offset-real`` / ``offset-synthetic``
     the same real pairs, each first aligned (the found alignment is the reference) and then
     moved by ``offsets`` random rigid offsets (any yaw, up to 3 m, up to 2 deg tilt), and the
@@ -22,6 +26,9 @@ default config), and, with ``detect=True``, on the detection that follows:
     left. With ``detect``, the first
     ``detect_pairs`` synthetic pairs are also run end to end with the exact transform, with
     ``refine`` and with ``off`` (and the large offset with ``auto`` against the pre-aligned pair).
+
+Every group reports the stage's seconds and, over the trials where it ran, the global search's
+(``Alignment.search_seconds``): how many trials searched, median and max.
 """
 
 from __future__ import annotations
@@ -64,24 +71,89 @@ def load_labelled(root: Path, scene: str):
     return v[:, :3], v[:, 3:6] / 255.0, np.load(folder / f"{scene}_sem_label.npy")
 
 
-def structure_agreement(ref_pts, ref_sem, res_pts, res_sem, m) -> tuple[float, float]:
-    """(point-to-plane RMS m of the rescan's structure points, moved by ``m``, that have reference
-    structure within 10 cm; share of its wall points that have). Normals of the reference
-    structure by PCA over 10 cm."""
+def _reference_structure(ref_pts, ref_sem):
+    """(points (S, 3), PCA normals over 10 cm (S, 3), cKDTree) of the reference's structure."""
     import open3d as o3d
     a = ref_pts[np.isin(ref_sem, STRUCTURE)]
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(a))
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.1, max_nn=30))
-    nrm = np.asarray(pcd.normals)
-    sel = np.isin(res_sem, STRUCTURE)
-    q = transform_points(m, res_pts[sel])
-    d, j = cKDTree(a).query(q, distance_upper_bound=REACH)
+    return a, np.asarray(pcd.normals), cKDTree(a)
+
+
+def _structure_residuals(ref_struct, res_struct, m):
+    """Signed point-to-plane residuals (m) of the rescan's structure points (R, 3) moved by ``m``
+    that have reference structure within 10 cm, and the (R,) mask of those that have."""
+    a, nrm, tree = ref_struct
+    q = transform_points(m, res_struct)
+    d, j = tree.query(q, distance_upper_bound=REACH)
     hit = np.isfinite(d)
+    return np.einsum("ij,ij->i", q[hit] - a[j[hit]], nrm[j[hit]]), hit
+
+
+def structure_agreement(ref_pts, ref_sem, res_pts, res_sem, m) -> tuple[float, float]:
+    """(point-to-plane RMS m of the rescan's structure points, moved by ``m``, that have reference
+    structure within 10 cm; share of its wall points that have). Normals of the reference
+    structure by PCA over 10 cm."""
+    sel = np.isin(res_sem, STRUCTURE)
+    r, hit = _structure_residuals(_reference_structure(ref_pts, ref_sem), res_pts[sel], m)
     if not hit.any():
         return float("inf"), 0.0
-    p2p = np.abs(np.einsum("ij,ij->i", q[hit] - a[j[hit]], nrm[j[hit]]))
     walls = res_sem[sel] == 1
-    return float(np.sqrt(np.mean(p2p ** 2))), float(hit[walls].mean()) if walls.any() else 0.0
+    return float(np.sqrt(np.mean(r ** 2))), float(hit[walls].mean()) if walls.any() else 0.0
+
+
+def best_structure_fit(ref_struct, res_struct, m, iterations: int = 50) -> np.ndarray:
+    """The rigid 4x4 nearest ``m`` that minimises the structure RMS itself: point-to-plane least
+    squares of the rescan's labelled structure (R, 3) onto the reference's (``ref_struct`` from
+    :func:`_reference_structure`), correspondences within 10 cm, iterated from ``m``. It uses the
+    labels the alignment never sees: the lowest RMS a rigid alignment can reach near ``m``, the
+    yardstick for how far two real reconstructions of one room disagree."""
+    from scipy.spatial.transform import Rotation
+    a, nrm, tree = ref_struct
+    m = np.asarray(m, dtype=np.float64).copy()
+    for _ in range(iterations):
+        q = transform_points(m, res_struct)
+        d, j = tree.query(q, distance_upper_bound=REACH)
+        hit = np.isfinite(d)
+        if hit.sum() < 6:
+            break
+        qh, p, n = q[hit], a[j[hit]], nrm[j[hit]]
+        jac = np.c_[np.cross(qh, n), n]
+        x = -np.linalg.lstsq(jac, np.einsum("ij,ij->i", qh - p, n), rcond=None)[0]
+        step = np.eye(4)
+        step[:3, :3] = Rotation.from_rotvec(x[:3]).as_matrix()
+        step[:3, 3] = x[3:]
+        m = step @ m
+        if np.abs(x).max() < 1e-6:
+            break
+    return m
+
+
+def structure_report(ref_pts, ref_sem, res_pts, res_sem, m) -> dict:
+    """The revisit figures of one found alignment ``m``: the structure RMS and wall share of
+    :func:`structure_agreement` with the residuals' distribution (median and 90th percentile of
+    |residual|, share beyond 3 cm, RMS of the best 90 %), and the same RMS and median after
+    :func:`best_structure_fit` with how far that fit is from ``m`` (largest displacement m over
+    the rescan's box, deg)."""
+    ref_struct = _reference_structure(ref_pts, ref_sem)
+    sel = np.isin(res_sem, STRUCTURE)
+    r, hit = _structure_residuals(ref_struct, res_pts[sel], m)
+    if not hit.any():
+        return {"structure_rms_m": float("inf"), "wall_share": 0.0}
+    walls = res_sem[sel] == 1
+    ab = np.sort(np.abs(r))
+    fit = best_structure_fit(ref_struct, res_pts[sel], m)
+    rf, _ = _structure_residuals(ref_struct, res_pts[sel], fit)
+    f_t, f_r = transform_error(fit, m, res_pts)
+    _, hit_fit = _structure_residuals(ref_struct, res_pts[sel], fit)
+    return {"structure_rms_m": float(np.sqrt(np.mean(r ** 2))),
+            "wall_share": float(hit[walls].mean()) if walls.any() else 0.0,
+            "structure_median_m": float(np.median(ab)), "structure_p90_m": float(np.percentile(ab, 90)),
+            "structure_beyond_3cm": float((ab > RMS_MAX).mean()),
+            "structure_trim90_rms_m": float(np.sqrt(np.mean(ab[: max(1, int(0.9 * len(ab)))] ** 2))),
+            "best_fit_rms_m": float(np.sqrt(np.mean(rf ** 2))), "best_fit_median_m": float(np.median(np.abs(rf))),
+            "best_fit_t_m": f_t, "best_fit_r_deg": f_r,
+            "best_fit_wall_share": float(hit_fit[walls].mean()) if walls.any() else 0.0}
 
 
 def random_offset(rng: np.random.Generator, max_t: float = 3.0, max_tilt: float = 2.0) -> np.ndarray:
@@ -122,7 +194,7 @@ def _trial(ref_pts, res_pts, cfg, true=None) -> dict:
     except InputError as exc:
         return {"error": exc.code, "seconds": time.perf_counter() - t0, "ok": False}
     out = {"method": al.method, "overlap": al.overlap, "confidence": al.confidence, "seconds": al.seconds,
-           "matrix": al.matrix}
+           "search_s": al.search_seconds, "matrix": al.matrix}
     if true is not None:
         t_err, r_err = transform_error(al.matrix, true, res_pts)
         out.update(t_err=t_err, r_err=r_err, ok=bool(t_err <= OFFSET_T and r_err <= OFFSET_R))
@@ -164,8 +236,8 @@ def run_align_suite(data_root: str | Path | None = None, offsets: int = 2, seed:
         t = _trial(ref_pts, res_pts, cfg)
         t["pair"] = f"{a}/{b}"
         if "matrix" in t:
-            rms, walls = structure_agreement(ref_pts, ref_sem, res_pts, res_sem, t["matrix"])
-            t.update(structure_rms_m=rms, wall_share=walls, ok=bool(rms <= RMS_MAX and walls >= WALL_MIN))
+            t.update(structure_report(ref_pts, ref_sem, res_pts, res_sem, t["matrix"]))
+            t["ok"] = bool(t["structure_rms_m"] <= RMS_MAX and t["wall_share"] >= WALL_MIN)
             if detect:
                 from ..pipeline import detect_changes
                 r = detect_changes(scan_from_arrays(ref_pts, ref_col, None), scan_from_arrays(res_pts, res_col, None))
@@ -215,11 +287,18 @@ def run_align_suite(data_root: str | Path | None = None, offsets: int = 2, seed:
 def _brief(t: dict) -> str:
     if "error" in t:
         return f"refused ({t['error']}), {t['seconds']:.2f} s"
-    parts = [t["method"], f"overlap {t['overlap']:.2f}", f"{t['seconds']:.2f} s"]
+    parts = [t["method"], f"overlap {t['overlap']:.2f}", f"{t['seconds']:.2f} s"
+             + (f" (search {t['search_s']:.2f} s)" if t.get("search_s") is not None else "")]
     if "t_err" in t:
         parts.append(f"err {100 * t['t_err']:.1f} cm / {t['r_err']:.2f} deg")
     if "structure_rms_m" in t:
-        parts.append(f"structure {100 * t['structure_rms_m']:.1f} cm, walls {t['wall_share']:.2f}")
+        parts.append(f"structure {100 * t['structure_rms_m']:.2f} cm, walls {t['wall_share']:.2f}")
+    if "best_fit_rms_m" in t:
+        parts.append(f"|res| median {100 * t['structure_median_m']:.1f} cm, p90 {100 * t['structure_p90_m']:.1f} cm, "
+                     f"{100 * t['structure_beyond_3cm']:.0f} % > 3 cm, best-90 % RMS "
+                     f"{100 * t['structure_trim90_rms_m']:.1f} cm; best rigid fit on the labels "
+                     f"{100 * t['best_fit_rms_m']:.2f} cm ({100 * t['best_fit_t_m']:.1f} cm / "
+                     f"{t['best_fit_r_deg']:.2f} deg away, walls {t['best_fit_wall_share']:.2f})")
     if "structure_inside" in t:
         parts.append(f"structure in objects {100 * t['structure_inside']:.2f} %")
     return ", ".join(parts) + (" ok" if t.get("ok") else " FAILED")
@@ -271,6 +350,10 @@ def summary(trials: dict) -> list[dict]:
         row = {"group": group, "trials": len(ts), "success": len(ok) / len(ts),
                "refused": sum("error" in t for t in ts), "median_s": float(np.median(secs)),
                "max_s": float(np.max(secs))}
+        search = [t["search_s"] for t in ts if t.get("search_s") is not None]
+        if search:      # the global search, on the trials where it ran
+            row.update(searched=len(search), search_median_s=float(np.median(search)),
+                       search_max_s=float(np.max(search)))
         errs = [t for t in ts if "t_err" in t]
         if errs:
             row["median_t_err_m"] = float(np.median([t["t_err"] for t in errs]))
@@ -281,6 +364,9 @@ def summary(trials: dict) -> list[dict]:
         if group == "revisits":
             st = [t for t in ts if "structure_rms_m" in t]
             row["median_structure_rms_m"] = float(np.median([t["structure_rms_m"] for t in st])) if st else None
+            fits = [t["best_fit_rms_m"] for t in st if "best_fit_rms_m" in t]
+            if fits:    # pairs whose best rigid fit on the labelled structure is within the bar
+                row["best_fit_within"] = sum(v <= RMS_MAX for v in fits) / len(fits)
             ins = [t["structure_inside"] for t in ts if "structure_inside" in t]
             if ins:
                 row["structure_inside_mean"] = float(np.mean(ins))
@@ -299,8 +385,10 @@ def format_align(report: dict, fmt: str = "table") -> str:
     cols = [("group", "group"), ("trials", "n"), ("success", "success"), ("refused", "refused"),
             ("median_t_err_m", "t_err med m"), ("max_t_err_m", "t_err max m"), ("median_r_err_deg", "r_err med deg"),
             ("median_off_t_err_m", "off t_err m"), ("median_structure_rms_m", "struct rms m"),
+            ("best_fit_within", "best fit <=3cm"),
             ("structure_inside_mean", "struct in obj"), ("structure_inside_ok", "<=1% share"),
-            ("median_s", "s med"), ("max_s", "s max")]
+            ("median_s", "s med"), ("max_s", "s max"), ("searched", "searched"),
+            ("search_median_s", "search s med"), ("search_max_s", "search s max")]
 
     def cell(v):
         return "-" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))
