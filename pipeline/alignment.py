@@ -572,9 +572,9 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
     res_pick = subsample(len(res_xyz), 2 * cfg.probe_points)
     res_probe, res_probe_normals = res_xyz[res_pick], np.asarray(res.normals)[res_pick]
 
-    def overlap(m):
-        return max(overlap_share(ref_tree, res_tree, ref_probe, res_probe, res_probe_normals, up_ref.vector, m,
-                                 cfg.overlap_distance))
+    def overlap(m, step=1):     # step: every step-th probe point only (ranking raw hypotheses)
+        return max(overlap_share(ref_tree, res_tree, ref_probe[::step], res_probe[::step],
+                                 res_probe_normals[::step], up_ref.vector, m, cfg.overlap_distance))
 
     ref_normals = np.asarray(ref.normals)
     src_xyz = np.asarray(src.points)
@@ -623,7 +623,9 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
         for up_b in _up_candidates(up_res.vector, up_ref.vector):
             hyps += structure_hypotheses(ref_xyz, np.asarray(ref.normals), res_xyz, np.asarray(res.normals),
                                          up_ref.vector, up_b, cfg)
-        scored = sorted(((overlap(h), h) for h in hyps), key=lambda s: -s[0])
+        # ranked on a quarter of the probe points (a hypothesis' overlap is only compared with
+        # the others' here; the screened poses are measured on all of them)
+        scored = sorted(((overlap(h, 4), h) for h in hyps), key=lambda s: -s[0])
         picked: list[np.ndarray] = []
         for _, h in scored:      # the best distinct hypotheses, screened by one coarse ICP each
             if len(picked) < cfg.refine_hypotheses and not any(_same_pose(h, g, res_xyz) for g in picked):

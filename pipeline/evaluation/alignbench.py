@@ -188,13 +188,15 @@ def transform_error(found: np.ndarray, true: np.ndarray, points: np.ndarray) -> 
 
 
 def _trial(ref_pts, res_pts, cfg, true=None) -> dict:
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         al = align_scans(ref_pts, res_pts, cfg)
     except InputError as exc:
-        return {"error": exc.code, "seconds": time.perf_counter() - t0, "ok": False}
+        return {"error": exc.code, "seconds": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
+                "ok": False}
+    # cpu_s: the process's CPU seconds (all threads), less bent by other load than the wall seconds
     out = {"method": al.method, "overlap": al.overlap, "confidence": al.confidence, "seconds": al.seconds,
-           "search_s": al.search_seconds, "matrix": al.matrix}
+           "cpu_s": time.process_time() - c0, "search_s": al.search_seconds, "matrix": al.matrix}
     if true is not None:
         t_err, r_err = transform_error(al.matrix, true, res_pts)
         out.update(t_err=t_err, r_err=r_err, ok=bool(t_err <= OFFSET_T and r_err <= OFFSET_R))
@@ -288,7 +290,8 @@ def _brief(t: dict) -> str:
     if "error" in t:
         return f"refused ({t['error']}), {t['seconds']:.2f} s"
     parts = [t["method"], f"overlap {t['overlap']:.2f}", f"{t['seconds']:.2f} s"
-             + (f" (search {t['search_s']:.2f} s)" if t.get("search_s") is not None else "")]
+             + (f" (search {t['search_s']:.2f} s)" if t.get("search_s") is not None else "")
+             + (f", cpu {t['cpu_s']:.2f} s" if "cpu_s" in t else "")]
     if "t_err" in t:
         parts.append(f"err {100 * t['t_err']:.1f} cm / {t['r_err']:.2f} deg")
     if "structure_rms_m" in t:
@@ -350,6 +353,9 @@ def summary(trials: dict) -> list[dict]:
         row = {"group": group, "trials": len(ts), "success": len(ok) / len(ts),
                "refused": sum("error" in t for t in ts), "median_s": float(np.median(secs)),
                "max_s": float(np.max(secs))}
+        cpu = [t["cpu_s"] for t in ts if "cpu_s" in t]
+        if cpu:
+            row.update(cpu_median_s=float(np.median(cpu)), cpu_max_s=float(np.max(cpu)))
         search = [t["search_s"] for t in ts if t.get("search_s") is not None]
         if search:      # the global search, on the trials where it ran
             row.update(searched=len(search), search_median_s=float(np.median(search)),
@@ -387,7 +393,8 @@ def format_align(report: dict, fmt: str = "table") -> str:
             ("median_off_t_err_m", "off t_err m"), ("median_structure_rms_m", "struct rms m"),
             ("best_fit_within", "best fit <=3cm"),
             ("structure_inside_mean", "struct in obj"), ("structure_inside_ok", "<=1% share"),
-            ("median_s", "s med"), ("max_s", "s max"), ("searched", "searched"),
+            ("median_s", "s med"), ("max_s", "s max"), ("cpu_median_s", "cpu s med"), ("cpu_max_s", "cpu s max"),
+            ("searched", "searched"),
             ("search_median_s", "search s med"), ("search_max_s", "search s max")]
 
     def cell(v):
