@@ -570,8 +570,9 @@ def detect_changes(reference: str | Path | Scan, rescan: str | Path | Scan,
         added by side, no moves, no rendering).
     gt_transforms : for ``gt-transforms``: a ground-truth result.json (path or dict) or 4x4 list.
     reference_cache : a :class:`pipeline.reference.ReferenceCache` of this reference (a scene's):
-        the reference's own products (loaded scan, up, generated views, renders, supervoxels) are
-        taken from it when there and stored in it when not; the result is the same.
+        the reference's own products (loaded scan, up, generated views, renders, coverage,
+        supervoxels, thinned points; its descriptors where they depend on it alone) are taken from
+        it when there and stored in it when not; the result is the same.
     """
     return run_methods(reference, rescan, [method], poses=poses, config=config, progress=progress,
                        rescan_to_reference=rescan_to_reference, gt_transforms=gt_transforms,

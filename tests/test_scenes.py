@@ -139,9 +139,11 @@ def test_reference_descriptors_cached_where_they_depend_on_the_reference_alone(v
         cache = ReferenceCache.for_file(tmp_path / "cache", ref)
         _assert_same_stages(one, _stages(ref, res, cache, config=scene))
         assert "descriptors" in (cache.stored if k == "cold" else cache.hits)
-    # through detect_changes, as a scene's revisit runs it
-    first = detect_changes(ref, res, config=scene, reference_cache=ReferenceCache.for_file(tmp_path / "e2e", ref))
-    second = detect_changes(ref, res, config=scene, reference_cache=ReferenceCache.for_file(tmp_path / "e2e", ref))
+    # through detect_changes, as a scene's revisit runs it (alignment off, as in _stages: matching the
+    # whole scene, the ICP's last-bit noise alone moves step 2's transform by ~3 mm from run to run)
+    exact = {**scene, "alignment": {"mode": "off"}}
+    first = detect_changes(ref, res, config=exact, reference_cache=ReferenceCache.for_file(tmp_path / "e2e", ref))
+    second = detect_changes(ref, res, config=exact, reference_cache=ReferenceCache.for_file(tmp_path / "e2e", ref))
     assert "descriptors" in second.inputs["reference_cache"]["reused"]
     assert _comparable(second.to_dict()) == _comparable(first.to_dict())
     # by default the reference's side is described near its own detections, which the rescan decides
