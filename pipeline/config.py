@@ -330,6 +330,34 @@ class ObjectsConfig(_Strict):
         True, description="A removed (added) object keeps only its points that the rescan (reference) does "
         "not hold within absent_distance: what is still there (the wall behind, a neighbour's edge that step 3 "
         "took along) is not what is gone. Ours.")
+    furniture_motions: bool = Field(
+        True, description="A two-sided object is 'moved' only by a motion furniture makes (step 2's "
+        "registration.furniture_motions, here for the fits of step 4): turned about the vertical by at most "
+        "max_tilt_deg off it, lifted by at most max_lift. Real suite: an added chair was paired with a strip of "
+        "a door by a 40 deg tilt at fitness 0.70, and the false moves on the real revisits tilted 10-179 deg. "
+        "Ours.")
+    max_tilt_deg: float = Field(10.0, ge=0, le=180, description="With furniture_motions: largest tilt (deg) of "
+                                "the vertical.")
+    max_lift: float = Field(0.2, ge=0, description="With furniture_motions: largest vertical shift (m) of the "
+                            "object's centroid.")
+    pair_rejected: bool = Field(
+        True, description="A removed (added) object is fitted into the larger one-sided candidates of the other "
+        "side that were no whole change (within pair_radius); when pair_share of it lands on one, it is moved "
+        "and its other side is the part it lands on (a chair slid out from under a table: its old place is one "
+        "component with the table's flagged edge). Ours.")
+    pair_radius: float = Field(2.0, gt=0, description="With pair_rejected: largest distance (m) between the "
+                               "object's and the candidate's centroids.")
+    pair_share: float = Field(0.8, gt=0, le=1, description="With pair_rejected: share of the object that must "
+                              "land within icp_distance of the candidate.")
+    trim_moved: float = Field(
+        0.02, ge=0, description="A moved object's point that its motion carries farther than this (m) from "
+        "the other scan, while the other scan holds a point at its own place nearer than trim_moved_ratio of "
+        "that distance, leaves the object: the no-motion explanation is clearly the better one (a static "
+        "neighbour's edge, a strip of wall that step 3 and the growth took along). Real suite, points of our "
+        "moved objects at fcbbddb: true points carried within 1.4 cm (median) / 2.9 cm (95th "
+        "percentile) by their motion, extra points 3.5 cm / 7.0 cm; at 2 cm and 0.7 the trim drops 1.1 % of "
+        "the true points and 70 % of the extra ones. 0 turns it off. Ours.")
+    trim_moved_ratio: float = Field(0.7, gt=0, le=1, description="See trim_moved.")
     side_min_share: float = Field(
         0.15, ge=0, le=1, description="A side with less than this share of the object's points counts as absent.")
 

@@ -65,6 +65,7 @@ from scipy.spatial import cKDTree
 
 from .config import ObjectsConfig
 from .io import transform_points
+from .registration import plausible_motions
 
 
 @dataclass(frozen=True)
@@ -208,18 +209,27 @@ def fit_rigid(src: np.ndarray, dst: np.ndarray, candidates: list[np.ndarray],
     rough = [candidates[i] for i in order[:4] if shares[i] >= 0.7 * shares[order[0]]]
     fits = []
 
-    def refine(init):
-        m = _icp(src, target, init, d, config.icp_iterations)
+    def score(m):
         moved = transform_points(m, src)
         back = (_share_within(transform_points(np.linalg.inv(m), dst), tree_back, d) if scenes
                 else _share_within(dst, cKDTree(moved), d))
-        fits.append((0.5 * (_share_within(moved, tree_d, d) + back), m))
+        return 0.5 * (_share_within(moved, tree_d, d) + back)
+
+    def refine(init):
+        m = _icp(src, target, init, d, config.icp_iterations)
+        fits.append((score(m), m))
 
     for init in rough:
         refine(init)
     best = max(fits, key=lambda x: x[0])[1]
     for turn in yaw_candidates(src, src, 4)[1:]:   # the best fit after a quarter / half turn of src
         refine(best @ turn)
+    if config.furniture_motions:   # furniture turns about the vertical and stays on the floor
+        ok = plausible_motions(np.stack([m for _, m in fits]), np.repeat(src.mean(axis=0)[None], len(fits), axis=0),
+                               config.max_tilt_deg, config.max_lift)
+        fits = [fit for fit, good in zip(fits, ok) if good]
+        if not fits:
+            return None, 0.0
     best_fit = max(f for f, _ in fits)
     # several fits are equally good for a symmetric object (a half turn) or a flat part (a
     # slide along its plane): take the smallest motion (mean point displacement) that moves
@@ -353,6 +363,7 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
     support = (low[0] & level(normals[0]), low[1] & level(normals[1]))    # each scan's floor itself
     sides: list = [None, None]   # each scan's _SideContext, made when a one-sided object first needs it
     found = []   # [change, score, matrix, reference indices, rescan indices]
+    rejected = []   # (side, indices): one-sided candidates that are no whole change
     queue = sorted(cands, key=lambda c: -(len(c[0]) + len(c[1])))
     while queue:
         ia, ib = queue.pop(0)
@@ -413,9 +424,12 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
                     sides[side] = _SideContext(*((ref_points, ref_colors, tree_ref) if side == 0
                                                  else (res_points, res_colors, tree_res)), normals[side], low[side])
                 if not sides[side].whole_change(ia if side == 0 else ib, (tree_res, tree_ref)[side], config):
+                    rejected.append((side, ia if side == 0 else ib))
                     continue
             score = float(np.mean(absent))
         found.append([change, round(float(np.clip(score, 0, 1)), 4), matrix, ia, ib])
+    if config.pair_rejected and rejected:
+        found = _pair_with_rejected(found, rejected, ref_points, res_points, ref_colors, res_colors, config)
     if config.grow_moved:
         found = _merge_and_grow(found, ref_points, res_points, tree_ref, tree_res, config, support)
     objects = []
@@ -429,12 +443,27 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
                 ia = ia[~np.isfinite(tree_res.query(ref_points[ia], distance_upper_bound=config.absent_distance)[0])]
             else:
                 ib = ib[~np.isfinite(tree_ref.query(res_points[ib], distance_upper_bound=config.absent_distance)[0])]
+        if config.trim_moved > 0 and change == "moved":
+            ia = ia[~static_better(ref_points[ia], matrix, tree_res, config)]
+            ib = ib[~static_better(res_points[ib], np.linalg.inv(matrix), tree_ref, config)]
         if len(ia) + len(ib) < config.min_points:
             continue
         side_a = ObjectSide(ref_points[ia], ref_colors[ia] if ref_colors is not None else None, ia) if len(ia) else None
         side_b = ObjectSide(res_points[ib], res_colors[ib] if res_colors is not None else None, ib) if len(ib) else None
         objects.append(ChangedObject(len(objects), change, score, matrix, side_a, side_b))
     return objects
+
+
+def static_better(points: np.ndarray, m: np.ndarray, other_tree: cKDTree, config: ObjectsConfig) -> np.ndarray:
+    """(N,) bool: the points (N, 3) of one side of a moved object that are better explained without
+    motion than by its motion ``m`` (4x4, this side -> the other): ``m`` carries them farther than
+    ``trim_moved`` (m) from the other scan (``other_tree``, its cKDTree), and the other scan holds a
+    point at their own place nearer than ``trim_moved_ratio`` times that distance."""
+    if not len(points):
+        return np.zeros(0, dtype=bool)
+    d_motion = other_tree.query(transform_points(m, points))[0]
+    d_static = other_tree.query(points)[0]
+    return (d_motion > config.trim_moved) & (d_static < config.trim_moved_ratio * d_motion)
 
 
 def observed_share(points: np.ndarray, tree: cKDTree, other_tree: cKDTree, index: np.ndarray,
@@ -603,6 +632,81 @@ def continuation_share(points: np.ndarray, normals: np.ndarray, colors: np.ndarr
     return going_on / touching if touching else 0.0
 
 
+def _pair_with_rejected(found: list, rejected: list, ref_points: np.ndarray, res_points: np.ndarray,
+                        ref_colors: np.ndarray | None, res_colors: np.ndarray | None, config: ObjectsConfig) -> list:
+    """A removed (added) object that is a moved object's one side, its other side a part of a
+    larger candidate that was no whole change (``rejected``: (side, indices)).
+
+    After a short move out of a group (a chair slid from under a table) the old place's changed
+    points form one component with the neighbour's flagged edge; that component is no whole
+    removal, so the new place is left alone as "added". Each one-sided object in ``found`` is
+    fitted into every rejected candidate of the other side whose centroid lies within
+    ``pair_radius`` (m): turns about the vertical at 30 deg steps, its centroid put on points of
+    the candidate, the best refined by ICP onto the candidate. When at least ``pair_share`` of
+    the object lands within ``icp_distance`` of the candidate, it is moved: its other side is
+    the candidate's points it lands on (within 2 ``icp_distance``; the neighbours' edges it grazes
+    leave later by ``trim_moved``). Returns the new ``found``.
+    """
+    d = config.icp_distance
+    rng = np.random.default_rng(0)
+    out = []
+    for obj in found:
+        change, side = obj[0], (0 if obj[0] == "removed" else 1)
+        if change not in ("removed", "added"):
+            out.append(obj)
+            continue
+        own_pts = (ref_points, res_points)[side][obj[3] if side == 0 else obj[4]]
+        src = own_pts[rng.permutation(len(own_pts))[:ICP_POINTS // 3]]
+        best = None
+        for other_side, idx in rejected:
+            if other_side == side or len(idx) < config.min_points:
+                continue
+            cand = (ref_points, res_points)[other_side][idx]
+            if np.linalg.norm(cand.mean(axis=0) - own_pts.mean(axis=0)) > config.pair_radius:
+                continue
+            tree = cKDTree(cand)
+            keys = np.floor(cand / 0.1).astype(np.int64)   # the candidate's points on a 10 cm grid as centres
+            _, first = np.unique(keys, axis=0, return_index=True)
+            centres = cand[first][:: max(1, len(first) // 60)]
+            seeds = []
+            c0 = src.mean(axis=0)
+            for turn in yaw_candidates(src, src, 12):
+                for c in centres:
+                    m = turn.copy()
+                    m[:3, 3] += np.array([c[0] - c0[0], c[1] - c0[1], 0.0])
+                    seeds.append(m)
+            shares = [_share_within(transform_points(m, src), tree, 2 * d) for m in seeds]
+            for k in np.argsort(shares)[::-1][:4]:
+                m = _icp(src, cand, seeds[k], d, config.icp_iterations)
+                if config.furniture_motions and not plausible_motions(m[None], c0[None], config.max_tilt_deg,
+                                                                      config.max_lift)[0]:
+                    continue
+                share = _share_within(transform_points(m, src), tree, d)
+                if share < config.pair_share or (best is not None and share <= best[0]):
+                    continue
+                # the part it lands on is its match: alike in size and colour, and carried back onto it
+                landed = idx[cKDTree(transform_points(m, own_pts)).query(cand, distance_upper_bound=2 * d)[0] < np.inf]
+                if not 0.5 <= len(landed) / len(own_pts) <= 2.0:
+                    continue
+                own_idx = obj[3] if side == 0 else obj[4]
+                if not colours_agree(*((ref_colors, own_idx, res_colors, landed) if side == 0
+                                       else (ref_colors, landed, res_colors, own_idx))):
+                    continue
+                back = _share_within(transform_points(np.linalg.inv(m), (ref_points, res_points)[other_side][landed]),
+                                     cKDTree(own_pts), d)
+                if back < config.moved_fitness:
+                    continue
+                best = (share, m, landed)
+        if best is None:
+            out.append(obj)
+            continue
+        share, m, landed = best
+        motion = m if side == 0 else np.linalg.inv(m)   # reference -> rescan
+        ia, ib = (obj[3], landed) if side == 0 else (landed, obj[4])
+        out.append(["moved", round(float(share), 4), motion, np.sort(ia), np.sort(ib)])
+    return out
+
+
 def _merge_and_grow(found: list, ref_points: np.ndarray, res_points: np.ndarray, tree_ref: cKDTree,
                     tree_res: cKDTree, config: ObjectsConfig, support: tuple[np.ndarray, np.ndarray]) -> list:
     """Moved objects made whole: parts with one motion merged, then grown (:func:`_grow_moved`).
@@ -638,7 +742,10 @@ def _merge_and_grow(found: list, ref_points: np.ndarray, res_points: np.ndarray,
             if len(ia) >= 3 and len(ib) >= 3:   # the whole object pins its motion down better
                 sub_a = ref_points[ia][:: max(1, len(ia) // ICP_POINTS)]
                 sub_b = res_points[ib][:: max(1, len(ib) // ICP_POINTS)]
-                obj[2] = _icp(sub_a, sub_b, obj[2], d, config.icp_iterations, coarse=False)
+                refined = _icp(sub_a, sub_b, obj[2], d, config.icp_iterations, coarse=False)
+                if not config.furniture_motions or plausible_motions(
+                        refined[None], sub_a.mean(axis=0)[None], config.max_tilt_deg, config.max_lift)[0]:
+                    obj[2] = refined   # (a refinement that tilts the object is no furniture motion)
             obj[3], obj[4] = ia, ib
         owner_a[obj[3][owner_a[obj[3]] < 0]] = k
         owner_b[obj[4][owner_b[obj[4]] < 0]] = k

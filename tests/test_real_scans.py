@@ -333,3 +333,102 @@ def test_a_tilted_real_scan_is_levelled(crop):
     for a, b in zip(level.objects, tilted.objects):
         pb = transform_points(np.linalg.inv(tilt), b.reference.points)
         assert np.linalg.norm(a.reference.points.mean(0) - pb.mean(0)) < 0.05
+
+
+def _turned(points: np.ndarray, yaw_deg: float, tilt_deg: float = 0.0, shift=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """4x4: a turn of ``points`` about the vertical through their centroid by yaw_deg, then a tilt
+    about the x axis through it by tilt_deg, then a shift (m)."""
+    c = points.mean(axis=0)
+    a, b = np.radians(yaw_deg), np.radians(tilt_deg)
+    yaw = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1.0]])
+    tilt = np.array([[1.0, 0, 0], [0, np.cos(b), -np.sin(b)], [0, np.sin(b), np.cos(b)]])
+    m = np.eye(4)
+    m[:3, :3] = tilt @ yaw
+    m[:3, 3] = c - m[:3, :3] @ c + np.asarray(shift)
+    return m
+
+
+def test_step4_a_tilted_fit_is_no_furniture_motion(crop):
+    # furniture turns about the vertical and stays on the floor; step 4's fit may not make an
+    # object "moved" by a motion that tilts it (real suite: an added chair was paired with a strip
+    # of a door by a 40 deg tilt at fitness 0.70, and the revisits' false "moves" tilted 10-179 deg)
+    from pipeline.objects import fit_rigid, yaw_candidates
+    pts, _, ins, nyu = crop
+    table = pts[ins == np.bincount(ins[nyu == TABLE]).argmax()]
+    cfg = ObjectsConfig()
+    tilted = transform_points(_turned(table, 30.0, tilt_deg=40.0, shift=(1.0, 0.5, 0.0)), table)
+    tilted += np.random.default_rng(0).normal(0, 0.004, tilted.shape)
+    m, fit = fit_rigid(table, tilted, yaw_candidates(table, tilted) + [_turned(table, 30.0, 40.0, (1.0, 0.5, 0.0))],
+                       ObjectsConfig(furniture_motions=False))
+    assert m is not None and fit >= cfg.moved_fitness                          # without the check: "moved"
+    assert np.degrees(np.arccos(np.clip(m[2, 2], -1, 1))) > 30
+    m, fit = fit_rigid(table, tilted, yaw_candidates(table, tilted) + [_turned(table, 30.0, 40.0, (1.0, 0.5, 0.0))], cfg)
+    assert m is None or fit < cfg.moved_fitness                                # with it: no furniture motion
+    # a turn about the vertical is still found
+    turned = transform_points(_turned(table, 30.0, shift=(1.0, 0.5, 0.0)), table)
+    m, fit = fit_rigid(table, turned, yaw_candidates(table, turned), cfg)
+    assert m is not None and fit >= 0.9
+    assert np.abs(transform_points(m, table) - turned).max() < 0.03
+
+
+def test_step4_a_turned_real_table_leaves_its_neighbours(crop):
+    # a real table turned 25 deg in place among real furniture. The whole method: step 3's
+    # supervoxels and the growth take strips of its neighbours and the wall along; without
+    # trim_moved 157 such points here, with it 45 (points the table's motion carries 1.4 cm
+    # from the rescan at the median, its neighbours' 3.5 cm)
+    from pipeline import detect_changes
+    pts, col, ins, nyu = crop
+    inst = np.bincount(ins[nyu == TABLE]).argmax()
+    obj = ins == inst
+    after = np.concatenate([pts[~obj], transform_points(_turned(pts[obj], 25.0), pts[obj])])
+    after_col = np.concatenate([col[~obj], col[obj]])
+    after_ins = np.concatenate([ins[~obj], ins[obj]])
+    idx, info = simulate_rescan(after, after_col, np.zeros((0, 3)), np.random.default_rng(0), CLEAN)
+    res, res_col, res_ins = transform_points(info["misalignment"], info["points"]), after_col[idx], after_ins[idx]
+
+    def moved(**config):
+        out = detect_changes(_scan(pts, col), _scan(res, res_col), config={"objects": config})
+        found = [o for o in out.objects if o.change == "moved"]
+        assert len(found) == 1, [o.change for o in out.objects]
+        o = found[0]
+        others = int((ins[o.reference.index] != inst).sum() + (res_ins[o.rescan.index] != inst).sum())
+        own = int((ins[o.reference.index] == inst).sum() + (res_ins[o.rescan.index] == inst).sum())
+        return others, own
+    others_without, own_without = moved(trim_moved=0.0)
+    others, own = moved()
+    assert others_without > 100
+    assert others < 0.4 * others_without
+    assert own >= 0.9 * own_without          # the table itself stays
+
+
+def test_step4_an_added_table_is_found_moved_out_of_a_larger_rejected_candidate(crop):
+    # a real table slid 0.6 m away from the wall and cabinet it stood by: its old place's changed
+    # points are one candidate with the flagged edges of its neighbours, which is no whole removal
+    # (real suite, slid-scene0005_01-7018: a chair slid out from beside a table was reported
+    # "added" only, mean IoU 0.44; with the pairing 0.95, moved, its transform right)
+    from pipeline.objects import _pair_with_rejected
+    pts, col, ins, nyu = crop
+    inst = np.bincount(ins[nyu == TABLE]).argmax()
+    table = ins == inst
+    motion = np.eye(4)
+    motion[:3, 3] = [0.6, 0.0, 0.0]
+    after = np.concatenate([pts[~table], transform_points(motion, pts[table])])
+    after_col = np.concatenate([col[~table], col[table]])
+    res, res_col = _rescan(after, after_col)
+    new_place = np.flatnonzero(_gaps(res, pts) & (cKDTree(transform_points(motion, pts[table])).query(res)[0] < 0.03))
+    near = cKDTree(pts[table]).query(pts)[0] < 0.6
+    candidate = np.flatnonzero(near & (table | np.isin(nyu, [1, 3, 16])))   # the table and its neighbours' edges
+    assert len(candidate) > 2 * table.sum()    # too large to be paired as a whole with the table
+    found = [["added", 1.0, None, np.zeros(0, dtype=np.int64), new_place]]
+    cfg = ObjectsConfig()
+    out = _pair_with_rejected(found, [(0, candidate)], pts, res, col, res_col, cfg)
+    assert [o[0] for o in out] == ["moved"]
+    _, _, m, ia, ib = out[0]
+    assert np.array_equal(ib, new_place)
+    assert table[ia].mean() > 0.75     # the old side is the table's old place (and edges trim_moved takes off)
+    assert np.isin(np.flatnonzero(table), ia).mean() > 0.8
+    assert np.abs(transform_points(m, pts[table]) - transform_points(motion, pts[table])).max() < 0.1
+    # a candidate that holds no such shape is left alone
+    elsewhere = np.flatnonzero(near & np.isin(nyu, [1, 3, 16]))
+    out = _pair_with_rejected(found, [(0, elsewhere)], pts, res, col, res_col, cfg)
+    assert [o[0] for o in out] == ["added"]
