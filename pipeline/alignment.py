@@ -164,17 +164,36 @@ def check_units(ref_points: np.ndarray, res_points: np.ndarray, ref_spacing: flo
 
 
 def voxel_cloud(points: np.ndarray, voxel: float, max_points: int, normal_radius: float,
-                seed: int = 0) -> o3d.geometry.PointCloud:
+                seed: int = 0, normals: bool = True) -> o3d.geometry.PointCloud:
     """Open3D cloud of (N, 3) points thinned on a ``voxel`` (m) grid (then a seeded random
-    subsample down to ``max_points``), with PCA normals over ``normal_radius`` (m)."""
+    subsample down to ``max_points``), with PCA normals over ``normal_radius`` (m) unless
+    ``normals`` is False."""
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
     pcd = pcd.voxel_down_sample(voxel)
     n = len(pcd.points)
     if n > max_points:
         idx = np.sort(np.random.default_rng(seed).choice(n, max_points, replace=False))
         pcd = pcd.select_by_index(idx.tolist())
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius, max_nn=20))
+    if normals:
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius, max_nn=20))
     return pcd
+
+
+def pca_normals(tree: cKDTree, points: np.ndarray, query: np.ndarray, radius: float, k: int = 20) -> np.ndarray:
+    """Unit normals (Q, 3) at the (Q, 3) ``query`` points from their at most ``k`` nearest of the
+    (N, 3) ``points`` (in ``tree``) within ``radius`` (m): the covariance's smallest eigenvector, as
+    Open3D's hybrid search gives, sign arbitrary; +z where fewer than 3 neighbours. For a subset
+    of a scan's points it is 4 times cheaper than Open3D's normals of the whole scan."""
+    d, j = tree.query(query, k=k, distance_upper_bound=radius)
+    valid = np.isfinite(d)
+    nb = np.vstack([points, np.zeros((1, 3))])[j]              # (Q, k, 3); the sentinel where missing
+    cnt = valid.sum(axis=1)
+    mean = (nb * valid[..., None]).sum(axis=1) / np.maximum(cnt, 1)[:, None]
+    c = (nb - mean[:, None]) * valid[..., None]
+    _, vec = np.linalg.eigh(np.einsum("qki,qkj->qij", c, c))
+    out = vec[:, :, 0].copy()
+    out[cnt < 3] = [0.0, 0.0, 1.0]
+    return out
 
 
 def _mm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -482,7 +501,8 @@ def structure_hypotheses(ref_xyz: np.ndarray, ref_normals: np.ndarray, res_xyz: 
     """Rescan -> reference 4x4 hypotheses from the room's structure: both scans levelled
     (their up onto +z), the yaw of each hypothesis from the dominant wall directions
     (reference's minus rescan's, plus k x 90 deg; :func:`wall_yaws`) and its translations from
-    the occupancy correlation (:class:`OccupancyCorrelator`). (N, 3) points and unit normals."""
+    the occupancy correlation (:class:`OccupancyCorrelator`). (N, 3) points and unit normals; the
+    rescan's normals may be those of a subset of its points (only their directions are used)."""
     ra, rb = rotation_onto(up_ref, np.array([0, 0, 1.0])), rotation_onto(up_res, np.array([0, 0, 1.0]))
     pa, pb = _mm(ref_xyz, ra.T), _mm(res_xyz, rb.T)
     ya = wall_yaws(pa, _mm(ref_normals, ra.T), cfg.wall_peaks)
@@ -552,7 +572,9 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
     if cfg.check_units and ref_spacing is not None and res_spacing is not None:
         check_units(ref_points, res_points, ref_spacing, res_spacing, cfg)
     ref = voxel_cloud(ref_points, cfg.voxel, cfg.max_points, cfg.normal_radius, cfg.seed)
-    res = voxel_cloud(res_points, cfg.voxel, cfg.max_points, cfg.normal_radius, cfg.seed + 1)
+    # the rescan's normals only where they are used (the overlap probe, its up and wall directions;
+    # the ICP moves it onto the reference's normals): pca_normals below
+    res = voxel_cloud(res_points, cfg.voxel, cfg.max_points, cfg.normal_radius, cfg.seed + 1, normals=False)
     ref_xyz, res_xyz = np.asarray(ref.points), np.asarray(res.points)
     rng = np.random.default_rng(cfg.seed)
 
@@ -570,7 +592,8 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
     ref_side = np.nonzero(np.abs(_mm(np.asarray(ref.normals), up_ref.vector)) < 0.5)[0]
     ref_probe = ref_xyz[ref_side[subsample(len(ref_side), cfg.probe_points)]]
     res_pick = subsample(len(res_xyz), 2 * cfg.probe_points)
-    res_probe, res_probe_normals = res_xyz[res_pick], np.asarray(res.normals)[res_pick]
+    res_probe = res_xyz[res_pick]
+    res_probe_normals = pca_normals(res_tree, res_xyz, res_probe, cfg.normal_radius)
 
     def overlap(m, step=1):     # step: every step-th probe point only (ranking raw hypotheses)
         return max(overlap_share(ref_tree, res_tree, ref_probe[::step], res_probe[::step],
@@ -618,10 +641,10 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
     search_s = None
     if cfg.mode == "auto" and not agree:
         ts = time.perf_counter()
-        up_res = estimate_up(res_xyz, np.asarray(res.normals))
+        up_res = estimate_up(res_probe, res_probe_normals)
         hyps = []
         for up_b in _up_candidates(up_res.vector, up_ref.vector):
-            hyps += structure_hypotheses(ref_xyz, np.asarray(ref.normals), res_xyz, np.asarray(res.normals),
+            hyps += structure_hypotheses(ref_xyz, np.asarray(ref.normals), res_xyz, res_probe_normals,
                                          up_ref.vector, up_b, cfg)
         # ranked on a quarter of the probe points (a hypothesis' overlap is only compared with
         # the others' here; the screened poses are measured on all of them)

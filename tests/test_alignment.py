@@ -340,6 +340,18 @@ def test_fpfh_fallback_runs_only_when_the_structure_search_is_unclear():
     assert _needs_fallback([], pts, cfg)
 
 
+def test_pca_normals_match_open3d_on_a_scan(synth_scans):
+    from pipeline.alignment import pca_normals, voxel_cloud
+    ref, _ = synth_scans
+    pcd = voxel_cloud(ref.points, 0.05, 40000, 0.12)
+    pts, want = np.asarray(pcd.points), np.asarray(pcd.normals)
+    pick = np.random.default_rng(0).choice(len(pts), 2000, replace=False)
+    got = pca_normals(cKDTree(pts), pts, pts[pick], 0.12)
+    assert np.allclose(np.linalg.norm(got, axis=1), 1.0)
+    agree = np.abs(np.einsum("ij,ij->i", got, want[pick]))
+    assert np.median(agree) > 0.999 and (agree > 0.95).mean() > 0.97, (np.median(agree), (agree > 0.95).mean())
+
+
 def test_einsum_products_match_matmul():
     from pipeline.alignment import _mm
     rng = np.random.default_rng(1)
