@@ -318,6 +318,13 @@ class ObjectsConfig(_Strict):
         "a piece a hole in the other scan cut out of a surface that is still there, not a whole object "
         "gone (real suite: true 0.00-0.44, hole pieces that pass observed_share 0.30-0.49). 1 turns the "
         "check off. Ours.")
+    max_rest_height: float = Field(
+        0.2, ge=0, description="A removed (added) object must stand on something: its lowest point at most "
+        "this high (m) above the floor under it, or its lowest points on a level surface that the other scan "
+        "holds too, up to 10 cm below them (a monitor on a desk). Furniture goes or comes whole, feet "
+        "included; a piece a hole in the other scan cut out of a sofa's back or a table's top floats (real "
+        "suite at fbec421, the one-sided objects the other checks let through: true ones -0.05-0.18 m above "
+        "the floor, 10 of the 14 false ones 0.21-0.87 m). 0 turns the check off. Ours.")
     max_support_share: float = Field(
         0.3, gt=0, le=1, description="A removed (added) object more than this share of which is support (the "
         "lowest surface, within 5 cm, of its 0.5 m cell: the floor) is dropped: floor revealed where something "

@@ -551,6 +551,7 @@ class _SideContext:
                  support: np.ndarray):
         self.points, self.colors, self.tree, self.normals, self.support = points, colors, tree, normals, support
         self.present: np.ndarray | None = None   # points the other scan holds too, made when first needed
+        self.floor_z: np.ndarray | None = None   # the floor height under each point, made when first needed
         sample = points[:: max(1, len(points) // 5000)]
         self.spacing = float(np.median(tree.query(sample, k=2)[0][:, 1]))
 
@@ -558,8 +559,9 @@ class _SideContext:
         """Is the one-sided object ``points[index]`` something gone (or new) as a whole, seen by the
         other scan? Not when the other scan does not cover its place (``observed_share``), when it
         is mostly support (``max_support_share``), when the floor around it is missing from the other
-        scan too (``floor_observed_share``), or when it is a piece cut out of a surface that goes on
-        unchanged (``max_continuation``). other_tree: the other scan's cKDTree."""
+        scan too (``floor_observed_share``), when it is a piece cut out of a surface that goes on
+        unchanged (``max_continuation``), or when it stands on nothing (``max_rest_height``,
+        :meth:`rests`). other_tree: the other scan's cKDTree."""
         if config.observed_share > 0 and observed_share(self.points, self.tree, other_tree, index, config) < config.observed_share:
             return False   # the other scan does not cover the place: unobserved, not gone / new
         if self.support[index].mean() > config.max_support_share:
@@ -568,7 +570,35 @@ class _SideContext:
             return False   # the floor around it is missing too: a gap in coverage, not a change
         if config.max_continuation < 1 and self.continuation(index, other_tree, config) > config.max_continuation:
             return False   # a piece cut out of a surface that is still there: a gap, not a change
+        if config.max_rest_height > 0 and not self.rests(index, other_tree, config):
+            return False   # it stands on nothing: a piece a hole cut out of something higher up
         return True
+
+    def rests(self, index: np.ndarray, other_tree: cKDTree, config: ObjectsConfig) -> bool:
+        """Does the one-sided object ``points[index]`` stand on something? Its lowest point is at
+        most ``max_rest_height`` above the floor under it (:func:`floor_height`), or its lowest
+        points (within 3 cm of the lowest) have, for at least half of them, a level surface that the
+        other scan holds too (within ``absent_distance``) up to 10 cm below them, within 10 cm
+        sideways (a monitor on a desk)."""
+        if self.floor_z is None:
+            self.floor_z = floor_height(self.points)
+        pts = self.points[index]
+        above = pts[:, 2] - self.floor_z[index]
+        if above.min() <= config.max_rest_height:
+            return True
+        self._present(other_tree, config)
+        mine = np.zeros(len(self.points), dtype=bool)
+        mine[index] = True
+        bottom = pts[above <= above.min() + 0.03]
+        bottom = bottom[:: max(1, len(bottom) // 200)]
+        held = 0
+        for b, near in zip(bottom, self.tree.query_ball_point(bottom, 0.1)):
+            near = np.asarray(near, dtype=np.int64)
+            near = near[~mine[near] & self.present[near]]
+            dz = b[2] - self.points[near, 2]
+            near = near[(dz >= 0) & (dz <= 0.1)]
+            held += bool(len(near) and level(self.normals[near]).any())
+        return held >= 0.5 * len(bottom)
 
     def floor_observed(self, index: np.ndarray, other_tree: cKDTree, config: ObjectsConfig) -> float:
         """Share of the floor (support points) within ``floor_radius`` of the object ``points[index]``,

@@ -212,6 +212,21 @@ def test_step4_a_hole_through_the_real_table_continues_it(crop):
     assert not found(**{**OFF, "max_continuation": 0.45})
 
 
+def test_step4_a_hole_high_in_real_furniture_stands_on_nothing(crop):
+    # a 0.3 m ball missing from the rescan through the real cabinet 0.8 m up: the piece it cuts
+    # out passes the other checks (the cabinet around it observed, its edge not mostly the same
+    # surface going on), but its lowest point is 0.5 m above the floor with nothing level under
+    # it; furniture goes or comes with its feet (real suite at fbec421: true one-sided objects
+    # -0.05-0.18 m above the floor, 10 of the 14 false ones 0.21-0.87 m)
+    pts, col, ins, nyu = crop
+    cabinet = pts[nyu == CABINET]
+    centre = cabinet[np.argmin(np.abs(cabinet[:, 2] - 0.8))]
+    found = _ball_hole(pts, col, centre, 0.3)
+    assert found(max_continuation=1.0, max_rest_height=0.0)
+    assert not found(max_continuation=1.0)
+    assert not found()
+
+
 def test_step4_a_removed_real_table_passes_every_check(crop):
     # the checks against holes and coverage gaps, at their defaults, keep a truly removed table;
     # it is removed as the real suite removes objects: the floor where it stood is filled (its
