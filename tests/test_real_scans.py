@@ -127,7 +127,8 @@ def _one_sided(objects) -> list:
     return [o for o in objects if o.change in ("removed", "added")]
 
 
-OFF = dict(observed_share=0.0, max_continuation=1.0, max_support_share=1.0, floor_observed_share=0.0, drop_support=False)   # the checks off
+OFF = dict(observed_share=0.0, max_continuation=1.0, max_support_share=1.0, floor_observed_share=0.0, max_rest_height=0.0,
+           drop_support=False)   # the checks off
 
 
 def _extract(ref, ref_col, res, res_col, **config):
