@@ -436,9 +436,15 @@ def validate_rigid(m: np.ndarray, what: str, tol: float = 1e-3) -> np.ndarray:
 
 
 def transform_points(m: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Apply a 4x4 transform to (N, 3) points (einsum: a (N, 3) x (3, 3) matmul goes through
-    BLAS and is several times slower here)."""
-    return np.einsum("ij,nj->ni", m[:3, :3], points) + m[:3, 3]
+    """Apply a 4x4 transform to (N, 3) points: (N, 3) m.
+
+    One matrix product, then the translation added column by column in place: broadcasting an
+    (N, 3) + (3,) addition (or an einsum) runs a 3-long inner loop and took 3-9 times as long
+    on 100k points on the 2-core development machine."""
+    out = np.asarray(points, dtype=np.float64) @ np.asarray(m[:3, :3], dtype=np.float64).T
+    for i in range(3):
+        out[:, i] += m[i, 3]
+    return out
 
 
 def write_points_ply(path: str | Path, points: np.ndarray, colors: np.ndarray | None = None,

@@ -63,33 +63,43 @@ def raycast_depth(scene: "o3d.t.geometry.RaycastingScene", cam: Camera) -> np.nd
     return ans["t_hit"].numpy().reshape(cam.height, cam.width).astype(np.float32)
 
 
-_DISCS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+_OFFSETS: dict[tuple[int, int], np.ndarray] = {}
 
 
-def _disc(r: int) -> tuple[np.ndarray, np.ndarray]:
-    if r not in _DISCS:
+def _disc_offsets(r: int, stride: int) -> np.ndarray:
+    """Flat index offsets (int64) of the pixels of a disc of radius ``r`` px in a row-major
+    buffer ``stride`` pixels wide."""
+    if (r, stride) not in _OFFSETS:
         dy, dx = np.mgrid[-r:r + 1, -r:r + 1]
         keep = dx ** 2 + dy ** 2 <= (r + 0.5) ** 2
-        _DISCS[r] = (dx[keep].ravel(), dy[keep].ravel())
-    return _DISCS[r]
+        _OFFSETS[r, stride] = (dy[keep] * stride + dx[keep]).ravel().astype(np.int64)
+    return _OFFSETS[r, stride]
 
 
 def splat_depth(points: np.ndarray, cam: Camera, radius: float) -> np.ndarray:
-    """(H, W) float32 z-buffer of (N, 3) points drawn as discs of ``radius`` (m)."""
+    """(H, W) float32 z-buffer of (N, 3) points drawn as discs of ``radius`` (m).
+
+    The z-buffer has a margin of ``2 MAX_SPLAT_PX + 1`` pixels on every side, so a disc never
+    needs clipping (a point is kept when its projection lies within ``MAX_SPLAT_PX`` of the
+    image); the margin is cut off at the end. Points are grouped by their disc radius in pixels
+    and each group is drawn with one ``np.minimum.at``."""
     h, w = cam.height, cam.width
-    buf = np.full(h * w, np.inf, dtype=np.float32)
+    pad = 2 * MAX_SPLAT_PX + 1
+    stride = w + 2 * pad
+    buf = np.full((h + 2 * pad) * stride, np.inf, dtype=np.float32)
     u, v, z = project(points, cam)
     ok = (z > 1e-3) & (u > -MAX_SPLAT_PX) & (u < w + MAX_SPLAT_PX) & (v > -MAX_SPLAT_PX) & (v < h + MAX_SPLAT_PX)
     u, v, z = u[ok], v[ok], z[ok]
-    ui, vi = np.rint(u).astype(np.int64), np.rint(v).astype(np.int64)
+    centre = (np.rint(v).astype(np.int64) + pad) * stride + (np.rint(u).astype(np.int64) + pad)
     rad = np.clip(np.rint(radius * cam.fx / z - 0.5), 0, MAX_SPLAT_PX).astype(np.int64)
     zf = z.astype(np.float32)
-    for r in np.unique(rad):
-        sel = rad == r
-        dx, dy = _disc(int(r))
-        uu = (ui[sel, None] + dx[None]).ravel()
-        vv = (vi[sel, None] + dy[None]).ravel()
-        zz = np.repeat(zf[sel], len(dx))
-        inside = (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
-        np.minimum.at(buf, vv[inside] * w + uu[inside], zz[inside])
-    return buf.reshape(h, w)
+    order = np.argsort(rad, kind="stable")
+    start = 0
+    for r, count in enumerate(np.bincount(rad, minlength=MAX_SPLAT_PX + 1)):
+        if not count:
+            continue
+        sel = order[start:start + count]
+        start += count
+        off = _disc_offsets(r, stride)
+        np.minimum.at(buf, (centre[sel, None] + off[None]).ravel(), np.repeat(zf[sel], len(off)))
+    return np.ascontiguousarray(buf.reshape(h + 2 * pad, stride)[pad:pad + h, pad:pad + w])
