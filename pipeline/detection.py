@@ -135,22 +135,21 @@ def detect_initial_changes(reference: Scan, rescan: Scan, cameras: list[Camera],
         d_r = render_depths(rescan, cameras, config.splat_radius_factor * rescan.spacing, sub(0.4, 0.8))
     else:
         d_s, d_r = depths
-    diffs = []
-    for a, b in zip(d_s, d_r):
-        valid = np.isfinite(a) & np.isfinite(b)
-        diffs.append(np.abs(a[valid] - b[valid]))
-    pooled = np.concatenate(diffs) if diffs else np.zeros(0)
+    # D_S - D_R per view: finite exactly where both renders hit a surface (inf - inf is nan,
+    # inf - x is inf); the valid pixels' absolute differences are pooled
+    with np.errstate(invalid="ignore"):
+        signed = [a - b for a, b in zip(d_s, d_r)]
+    valid = [np.isfinite(d) for d in signed]
+    pooled = np.concatenate([np.abs(d[v]) for d, v in zip(signed, valid)]) if signed else np.zeros(0)
     threshold = difference_threshold(pooled, config)
 
     ref_det, res_det, changed_px = [], [], 0
-    for a, b, cam in zip(d_s, d_r, cameras):
-        valid = np.isfinite(a) & np.isfinite(b)
-        diff = np.where(valid, a, 0.0) - np.where(valid, b, 0.0)
-        changed = valid & (np.abs(diff) > threshold)
+    for a, b, d, ok, cam in zip(d_s, d_r, signed, valid, cameras):
+        changed = ok & (np.abs(d) > threshold)
         changed_px += int(changed.sum())
-        for depth, nearer, out in ((a, changed & (a < b), ref_det), (b, changed & (b < a), res_det)):
+        for depth, nearer, out in ((a, changed & (d < 0), ref_det), (b, changed & (d > 0), res_det)):
             if nearer.any():   # the back-projected pixel and its depth (for the range term)
-                out.append(np.c_[backproject(depth, cam, nearer), depth[nearer]])
+                out.append(np.column_stack([backproject(depth, cam, nearer), depth[nearer]]))
     if progress:
         progress(0.9)
     ref_tree, res_tree = cKDTree(reference.points), cKDTree(rescan.points)
@@ -194,7 +193,7 @@ def surface_gap_tolerance(points_a: np.ndarray, points_b: np.ndarray, tree_a: cK
     gaps = []
     for pts, other in ((points_a, tree_b), (points_b, tree_a)):
         sample = pts[rng.permutation(len(pts))[:GAP_SAMPLE]]
-        d, _ = other.query(sample, distance_upper_bound=GAP_CAP)
+        d, _ = other.query(sample, distance_upper_bound=GAP_CAP, workers=-1)
         gaps.append(d[np.isfinite(d)])
     gaps = np.concatenate(gaps)
     if gaps.size == 0:
@@ -219,14 +218,14 @@ def changed_scan_points(scan: Scan, own_tree: cKDTree, other_tree: cKDTree, dete
     if not detections:
         return np.zeros(n, dtype=bool)
     det = dedup(np.concatenate(detections), config.dedup_voxel)
-    snap, j = own_tree.query(det[:, :3], distance_upper_bound=2 * scan.spacing + 0.01)
+    snap, j = own_tree.query(det[:, :3], distance_upper_bound=2 * scan.spacing + 0.01, workers=-1)
     ok = np.isfinite(snap)
     depth = np.full(n, np.inf)
     np.minimum.at(depth, j[ok], det[ok, 3])
     shown = np.flatnonzero(np.isfinite(depth))
     allowed = np.full(n, np.inf)
     allowed[shown] = tolerance + config.tolerance_per_range2 * depth[shown] ** 2
-    gap, _ = other_tree.query(scan.points[shown])
+    gap, _ = other_tree.query(scan.points[shown], workers=-1)
     changed = np.zeros(n, dtype=bool)
     changed[shown[gap > allowed[shown]]] = True
     changed = drop_specks(scan.points, changed, config.min_cluster_points)
@@ -234,10 +233,10 @@ def changed_scan_points(scan: Scan, own_tree: cKDTree, other_tree: cKDTree, dete
         return changed
     seeds = np.flatnonzero(changed)
     radius = config.assign_radius or 1.5 * scan.spacing
-    d, k = cKDTree(scan.points[seeds]).query(scan.points, distance_upper_bound=radius)
+    d, k = cKDTree(scan.points[seeds]).query(scan.points, distance_upper_bound=radius, workers=-1)
     near = np.flatnonzero(np.isfinite(d) & ~changed)
     if len(near):
-        gap, _ = other_tree.query(scan.points[near])
+        gap, _ = other_tree.query(scan.points[near], workers=-1)
         changed[near[gap > allowed[seeds[k[near]]]]] = True
     return changed
 
