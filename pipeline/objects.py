@@ -359,7 +359,8 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
 
     tree_ref, tree_res = cKDTree(ref_points), cKDTree(res_points)
     normals = (estimate_normals(ref_points), estimate_normals(res_points))
-    low = (support_mask(ref_points), support_mask(res_points))           # near each scan's floor
+    floor_z = (floor_height(ref_points), floor_height(res_points))       # the floor under each point
+    low = tuple(np.abs(p[:, 2] - f) < SUPPORT_BAND for p, f in zip((ref_points, res_points), floor_z))  # near it
     support = (low[0] & level(normals[0]), low[1] & level(normals[1]))    # each scan's floor itself
     sides: list = [None, None]   # each scan's _SideContext, made when a one-sided object first needs it
     found = []   # [change, score, matrix, reference indices, rescan indices]
@@ -422,7 +423,8 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
                 side = 0 if change == "removed" else 1
                 if sides[side] is None:
                     sides[side] = _SideContext(*((ref_points, ref_colors, tree_ref) if side == 0
-                                                 else (res_points, res_colors, tree_res)), normals[side], low[side])
+                                                 else (res_points, res_colors, tree_res)), normals[side], low[side],
+                                                 floor_z[side])
                 if not sides[side].whole_change(ia if side == 0 else ib, (tree_res, tree_ref)[side], config):
                     rejected.append((side, ia if side == 0 else ib))
                     continue
@@ -545,13 +547,14 @@ CONTINUATION_COLOUR = 0.1   # largest colour difference (per channel, [0, 1]) ac
 class _SideContext:
     """One scan for :meth:`whole_change`: points (N, 3) m, colors (N, 3) in [0, 1] or None, tree
     its cKDTree, normals (N, 3) (:func:`estimate_normals`), support (N,) bool: near the floor
-    (:func:`support_mask`)."""
+    (:func:`support_mask`), floor_z (N,) m: :func:`floor_height` of ``points`` if already known."""
 
     def __init__(self, points: np.ndarray, colors: np.ndarray | None, tree: cKDTree, normals: np.ndarray,
-                 support: np.ndarray):
+                 support: np.ndarray, floor_z: np.ndarray | None = None):
         self.points, self.colors, self.tree, self.normals, self.support = points, colors, tree, normals, support
         self.present: np.ndarray | None = None   # points the other scan holds too, made when first needed
-        self.floor_z: np.ndarray | None = None   # the floor height under each point, made when first needed
+        self.floor_z = floor_z   # (N,) the floor under each point (:func:`floor_height`); None: made when needed
+        self.support_index: np.ndarray | None = None   # np.flatnonzero(support), made when first needed
         sample = points[:: max(1, len(points) // 5000)]
         self.spacing = float(np.median(tree.query(sample, k=2)[0][:, 1]))
 
@@ -606,17 +609,26 @@ class _SideContext:
         fewer than ``floor_min_points`` floor points lie that near."""
         self._present(other_tree, config)
         sub = self.points[index][:: max(1, len(index) // 1000)]
-        near = self.tree.query_ball_point(sub, config.floor_radius)
-        ring = np.unique(np.concatenate([np.asarray(n, dtype=np.int64) for n in near])) if len(near) else index[:0]
-        ring = np.setdiff1d(ring, index)
-        ring = ring[self.support[ring]]
+        r = config.floor_radius
+        if self.support_index is None:
+            self.support_index = np.flatnonzero(self.support)
+        # the support points within r of a point of ``sub``: those in its bounding box grown by r,
+        # each tested against its nearest point of ``sub`` (the set a ball query per point of
+        # ``sub`` gives, without gathering every ball)
+        cand = self.support_index
+        pts = self.points[cand]
+        box = np.all((pts >= sub.min(axis=0) - r) & (pts <= sub.max(axis=0) + r), axis=1)
+        cand, pts = cand[box], pts[box]
+        d = cKDTree(sub).query(pts, distance_upper_bound=np.nextafter(r, np.inf))[0] if len(cand) else np.zeros(0)
+        ring = np.setdiff1d(cand[d <= r], index)
         if len(ring) < config.floor_min_points:
             return 1.0
         return float(self.present[ring].mean())
 
     def _present(self, other_tree: cKDTree, config: ObjectsConfig) -> None:
         if self.present is None:
-            self.present = np.isfinite(other_tree.query(self.points, distance_upper_bound=config.absent_distance)[0])
+            self.present = np.isfinite(other_tree.query(self.points, distance_upper_bound=config.absent_distance,
+                                                         workers=-1)[0])
 
     def continuation(self, index: np.ndarray, other_tree: cKDTree, config: ObjectsConfig) -> float:
         """Share of a one-sided object's contact with what the other scan still holds that is the

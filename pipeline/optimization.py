@@ -81,7 +81,7 @@ class Labelling:
 def carried_share(side: SideGraph, matrix: np.ndarray, tau: float) -> np.ndarray:
     """(M,) share of each supervoxel's points that ``matrix`` carries within tau of the other scan."""
     moved = transform_points(matrix, side.points) if matrix is not None else side.points
-    d, _ = side.other_tree.query(moved, distance_upper_bound=tau)
+    d, _ = side.other_tree.query(moved, distance_upper_bound=tau, workers=-1)
     hit = np.isfinite(d).astype(np.float64)
     m = side.count
     return np.bincount(side.labels, weights=hit, minlength=m) / np.maximum(np.bincount(side.labels, minlength=m), 1)

@@ -132,7 +132,7 @@ def oriented_normals(points: np.ndarray, radius: float, eyes: np.ndarray) -> np.
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=30))
     n = np.asarray(pcd.normals).copy()
-    _, j = cKDTree(eyes).query(points)
+    _, j = cKDTree(eyes).query(points, workers=-1)
     flip = np.einsum("ij,ij->i", n, eyes[j] - points) < 0
     n[flip] *= -1
     return n
@@ -357,7 +357,10 @@ class _Run:
                 if cfg.registration.match_region == "detections":   # each side near its own detections
                     dist = np.full(len(pts), np.inf)
                     if len(det_pts):
-                        dist, _ = cKDTree(det_pts).query(pts)
+                        # only distances up to the region and its context matter (farther: inf)
+                        reach = cfg.registration.region_radius + (context or 0.0)
+                        dist, _ = cKDTree(det_pts).query(pts, distance_upper_bound=np.nextafter(reach, np.inf),
+                                                         workers=-1)
                     keep = dist <= cfg.registration.region_radius
                     if context is not None:   # a local descriptor needs only the region and a margin
                         crop = dist <= cfg.registration.region_radius + context
