@@ -44,9 +44,10 @@
    more than ``max_support_share`` of it is support (:func:`support_mask`, the floor): floor
    revealed where something stood, or a gap in the floor, is no object. A kept one-sided object
    keeps only its points that the other scan does not hold (``trim_one_sided``).
-5. **Filter.** Objects with fewer than ``min_points`` points, a bounding-box diagonal under
-   ``min_extent``, or thinner than ``min_thickness`` (a flat patch: a hole in one scan
-   that the other scan fills) are dropped, and so are objects the other scan explains
+5. **Filter.** Objects with fewer than ``min_points`` points (a moved one: on either side, once
+   the floor and the points its motion explains worse than no motion have left it), a
+   bounding-box diagonal under ``min_extent``, or thinner than ``min_thickness`` (a flat patch:
+   a hole in one scan that the other scan fills) are dropped, and so are objects the other scan explains
    without motion: their *absent share* (the share of their points with no point of the
    other scan within ``absent_distance``, averaged over their sides) is under ``min_absent``.
 6. **Score** in [0, 1]: for ``moved``, the mean of the two sides' ICP fitness; for the
@@ -434,6 +435,19 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
         found = _pair_with_rejected(found, rejected, ref_points, res_points, ref_colors, res_colors, config)
     if config.grow_moved:
         found = _merge_and_grow(found, ref_points, res_points, tree_ref, tree_res, config, support)
+    return final_objects(found, ref_points, ref_colors, res_points, res_colors, tree_ref, tree_res, support, config)
+
+
+def final_objects(found: list, ref_points: np.ndarray, ref_colors: np.ndarray | None, res_points: np.ndarray,
+                  res_colors: np.ndarray | None, tree_ref: cKDTree, tree_res: cKDTree,
+                  support: tuple[np.ndarray, np.ndarray], config: ObjectsConfig) -> list["ChangedObject"]:
+    """The objects of step 4's candidates ``found`` ([change, score, 4x4 or None, reference indices,
+    rescan indices] each), trimmed and filtered: the floor leaves every object (``drop_support``;
+    ``support`` (N,), (M,) bool per scan), a removed / added one keeps what the other scan does not
+    hold (``trim_one_sided``), a moved one loses the points that no motion explains better
+    (``trim_moved``, :func:`static_better`). An object left with fewer than ``min_points`` points
+    is dropped, and so is a moved one left with fewer than ``min_points`` on either side: both
+    scans must still hold what moved. tree_ref / tree_res: the scans' cKDTrees."""
     objects = []
     for change, score, matrix, ia, ib in found:
         if config.drop_support:   # the floor an object stands on is not part of it
@@ -450,6 +464,8 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
             ib = ib[~static_better(res_points[ib], np.linalg.inv(matrix), tree_ref, config)]
         if len(ia) + len(ib) < config.min_points:
             continue
+        if change == "moved" and min(len(ia), len(ib)) < config.min_points:
+            continue   # a move both scans no longer hold (the floor or the trim took one side)
         side_a = ObjectSide(ref_points[ia], ref_colors[ia] if ref_colors is not None else None, ia) if len(ia) else None
         side_b = ObjectSide(res_points[ib], res_colors[ib] if res_colors is not None else None, ib) if len(ib) else None
         objects.append(ChangedObject(len(objects), change, score, matrix, side_a, side_b))

@@ -448,3 +448,36 @@ def test_step4_an_added_table_is_found_moved_out_of_a_larger_rejected_candidate(
     elsewhere = np.flatnonzero(near & np.isin(nyu, [1, 3, 16]))
     out = _pair_with_rejected(found, [(0, elsewhere)], pts, res, col, res_col, cfg)
     assert [o[0] for o in out] == ["added"]
+
+
+def test_step4_a_move_that_one_scan_no_longer_holds_is_dropped(crop):
+    # a moved candidate whose one side is only floor: the floor leaves every object, and without
+    # the rule a "moved" object with no rescan point was reported (real suite,
+    # removed-scene0001_00-7025: 70 reference points 4-14 cm above the floor, typed moved, its
+    # rescan side all floor and trimmed; one of the suite's 7 false objects)
+    from pipeline.objects import SUPPORT_BAND, estimate_normals, final_objects, floor_height, level
+    pts, col, ins, nyu = crop
+    inst = np.bincount(ins[nyu == TABLE]).argmax()
+    table = ins == inst
+    motion = np.eye(4)
+    motion[:3, 3] = [0.6, 0.0, 0.0]
+    after = np.concatenate([pts[~table], transform_points(motion, pts[table])])
+    after_col = np.concatenate([col[~table], col[table]])
+    res, res_col = _rescan(after, after_col)
+
+    def support(p):
+        return (np.abs(p[:, 2] - floor_height(p)) < SUPPORT_BAND) & level(estimate_normals(p))
+
+    sup = (support(pts), support(res))
+    new_place = cKDTree(transform_points(motion, pts[table])).query(res)[0] < 0.03
+    ia = np.flatnonzero(table)
+    ib_table = np.flatnonzero(new_place & ~sup[1])
+    ib_floor = np.flatnonzero(sup[1] & (cKDTree(transform_points(motion, pts[table])[:, :2]).query(res[:, :2])[0] < 0.3))
+    assert len(ib_table) > 200 and len(ib_floor) > 200
+    cfg = ObjectsConfig()
+    trees = cKDTree(pts), cKDTree(res)
+    kept = final_objects([["moved", 0.9, motion, ia, ib_table]], pts, col, res, res_col, *trees, sup, cfg)
+    assert [o.change for o in kept] == ["moved"]       # both scans hold the table: kept
+    assert kept[0].rescan is not None and len(kept[0].rescan.points) >= cfg.min_points
+    dropped = final_objects([["moved", 0.9, motion, ia, ib_floor]], pts, col, res, res_col, *trees, sup, cfg)
+    assert dropped == []                                 # its rescan side was floor only
