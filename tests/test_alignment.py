@@ -377,6 +377,50 @@ def test_real_revisit_structure_is_near_its_best_rigid_fit():
 
 
 @pytest.mark.shared_data
+def test_polish_on_the_dominant_planes_brings_a_real_revisit_under_3_cm():
+    """scene0006_00/01: polished on every ICP point ours had 3.12 cm structure RMS, 0.24 cm above the
+    best rigid fit of the labelled structure (2.88 cm); polished only on the points whose normals lie
+    near the reference's three dominant normal directions (floor, two wall directions) it is under
+    3 cm and within 0.1 cm of that fit (2.93 cm measured)."""
+    from pipeline.evaluation.alignbench import _reference_structure, _structure_residuals, best_structure_fit
+    a, _, sem_a, _ = _real("scene0006_00")
+    b, _, sem_b, _ = _real("scene0006_01")
+    ref_struct, res_struct = _reference_structure(a, sem_a), b[np.isin(sem_b, STRUCTURE)]
+
+    def rms(m):
+        return float(np.sqrt(np.mean(_structure_residuals(ref_struct, res_struct, m)[0] ** 2)))
+    al = align_scans(a, b, AlignmentConfig())
+    every = align_scans(a, b, AlignmentConfig(polish_axes=0))
+    best = rms(best_structure_fit(ref_struct, res_struct, al.matrix))
+    assert rms(al.matrix) <= 0.030 and rms(al.matrix) < best + 0.001, (rms(al.matrix), best)
+    assert rms(al.matrix) < rms(every.matrix) - 0.001, (rms(al.matrix), rms(every.matrix))
+
+
+def test_polish_source_keeps_the_points_on_the_dominant_planes(synth_scans):
+    """The polish's points: normals within polish_axes_deg of one of the given axes; every ICP point
+    when the setting is off or too few points qualify."""
+    from pipeline.alignment import _polish_source, pca_normals, voxel_cloud
+    pts = synth_scans[1].points
+    res = voxel_cloud(pts, 0.05, 40000, 0.12, normals=False)
+    xyz = np.asarray(res.points)
+    pick = np.arange(0, len(xyz), 2)
+    nrm = pca_normals(cKDTree(xyz), xyz, xyz[pick], 0.12)
+    fallback = res.select_by_index(list(range(10)))
+    axes = [np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])]
+    turn = np.eye(4)
+    turn[:3, :3] = Rotation.from_euler("z", 30, degrees=True).as_matrix()
+    for m in (np.eye(4), turn):      # the normals are compared after m turns them
+        got = np.asarray(_polish_source(res, pick, nrm, axes, m, AlignmentConfig(), fallback).points)
+        sel = cKDTree(got).query(xyz[pick])[0] == 0       # the probe points it kept
+        turned = nrm[sel] @ m[:3, :3].T
+        assert 100 < sel.sum() < len(pick) and len(got) == sel.sum()
+        assert (np.abs(turned @ np.array(axes).T).max(axis=1) > np.cos(np.radians(12.0)) - 1e-9).all()
+    assert _polish_source(res, pick, nrm, axes, np.eye(4), AlignmentConfig(polish_axes=0), fallback) is fallback
+    assert _polish_source(res, pick, nrm, axes, np.eye(4), AlignmentConfig(polish_min_share=1.0),
+                          fallback) is fallback
+
+
+@pytest.mark.shared_data
 def test_scans_of_different_rooms_are_refused():
     a, _, _, _ = _real("scene0002_00")
     b, _, _, _ = _real("scene0007_00")
