@@ -301,6 +301,11 @@ class ObjectsConfig(_Strict):
                                   "points lie this close (m) are parts of one object and merged.")
     grow_moved: bool = Field(True, description="Grow a moved object by the points of its extent that its motion "
                              "explains (after a small motion most of it is consistent with no motion too).")
+    grow_min_overlap: float = Field(
+        0.05, ge=0, le=1, description="With grow_moved: only a move whose two places overlap grows (at least "
+        "this share of its rescan side, where it stands, within voxel_size of its reference side, where it stood); "
+        "a move clear of its old place has both places changed whole, and growth only takes in touching "
+        "neighbours. 0 = every move grows. Ours.")
     observed_share: float = Field(
         0.5, ge=0, le=1, description="A removed (added) object is kept only when at least this share of its "
         "unchanged surroundings is in the rescan (reference) too: where the other scan merely ends (part of "

@@ -841,7 +841,9 @@ def _grow_moved(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, ref_points: np.nd
 
     After a small motion most of an object lies where it lay before: those points are
     consistent with no motion too, so step 3 leaves them static and the object is found as
-    two slabs. Its extent in the reference frame is the bounding box of its reference side
+    two slabs. Only such moves grow: one with less than ``grow_min_overlap`` of its rescan side
+    (where it stands) within ``voxel_size`` of its reference side (where it stood) left its old
+    place, both its places are changed whole, and growth would only take in neighbours. Its extent in the reference frame is the bounding box of its reference side
     and its rescan side moved back by ``m^-1``; every reference point inside it (1 cm margin)
     that ``m`` carries within ``icp_distance`` of the rescan joins the reference side, and
     likewise for the rescan side; floor points (``support``, :func:`support_mask`) never join: a
@@ -850,6 +852,12 @@ def _grow_moved(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, ref_points: np.nd
     """
     d, margin = config.icp_distance, 0.01
     inv = np.linalg.inv(m)
+    if config.grow_min_overlap > 0 and len(ia) and len(ib):
+        # a move clear of its old place: both places are changed whole, growth only takes in neighbours
+        new_place = res_points[ib][:: max(1, len(ib) // 2000)]
+        near = cKDTree(ref_points[ia]).query(new_place, distance_upper_bound=config.voxel_size)[0] < np.inf
+        if near.mean() < config.grow_min_overlap:
+            return np.sort(ia), np.sort(ib)
     out = []
     floors = support if support is not None else (np.zeros(len(ref_points), bool), np.zeros(len(res_points), bool))
     for own, other, pts, opts, t, back, tree_own, tree_other, floor in (

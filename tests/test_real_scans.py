@@ -481,3 +481,32 @@ def test_step4_a_move_that_one_scan_no_longer_holds_is_dropped(crop):
     assert kept[0].rescan is not None and len(kept[0].rescan.points) >= cfg.min_points
     dropped = final_objects([["moved", 0.9, motion, ia, ib_floor]], pts, col, res, res_col, *trees, sup, cfg)
     assert dropped == []                                 # its rescan side was floor only
+
+
+def test_step4_a_move_clear_of_its_old_place_does_not_grow_into_its_neighbours(crop):
+    # growth makes a small move whole (its body lies where it lay); a move clear of its old place
+    # has both places changed whole, and growing it only takes in what stands by it: here 59 points
+    # of the real table's neighbours (real suite: touching-scene0002_01-7036 precision 0.82 -> 0.97)
+    from pipeline.objects import SUPPORT_BAND, _grow_moved, estimate_normals, floor_height, level
+    pts, col, ins, nyu = crop
+    inst = np.bincount(ins[nyu == TABLE]).argmax()
+    table = ins == inst
+
+    def support(p):
+        return (np.abs(p[:, 2] - floor_height(p)) < SUPPORT_BAND) & level(estimate_normals(p))
+
+    for shift, clear in ((0.6, True), (0.1, False)):
+        motion = np.eye(4)
+        motion[:3, 3] = [shift, 0.0, 0.0]
+        after = np.concatenate([pts[~table], transform_points(motion, pts[table])])
+        res, _ = _rescan(after, np.concatenate([col[~table], col[table]]))
+        ia = np.flatnonzero(table)
+        ib = np.flatnonzero(cKDTree(transform_points(motion, pts[table])).query(res)[0] < 0.02)
+        args = (motion, pts, res, cKDTree(pts), cKDTree(res))
+        ga, gb = _grow_moved(ia, ib, *args, ObjectsConfig(), (support(pts), support(res)))
+        if clear:
+            assert np.array_equal(ga, ia) and np.array_equal(gb, ib)
+            every, _ = _grow_moved(ia, ib, *args, ObjectsConfig(grow_min_overlap=0), (support(pts), support(res)))
+            assert (~table[every]).sum() > 20     # what growing it anyway takes in
+        else:
+            assert len(gb) > 1.5 * len(ib)        # a small move still grows whole
