@@ -76,9 +76,10 @@ class AlignmentConfig(_Strict):
     tukey_k: float = Field(0.05, gt=0, description="Tukey kernel width (m) of the point-to-plane residuals, "
                            "first this, then half of it: moved furniture beyond it gets no weight.")
     icp_iterations: int = Field(30, ge=1, description="ICP iterations per run.")
-    polish_axes: int = Field(3, ge=0, description="The polish moves only rescan points whose normals lie near one "
-                             "of the reference's this many dominant normal directions (a room's floor and two wall "
-                             "directions); 0: every ICP point.")
+    polish_axes: int = Field(0, ge=0, description="The polish moves only rescan points whose normals lie near one "
+                             "of the reference's this many dominant normal directions (3: a room's floor and two wall "
+                             "directions; real revisits within 3 cm structure RMS 12 -> 14 of 15, but the real suite's "
+                             "detection loses 0.01 mean IoU and 0.02 precision); 0: every ICP point.")
     polish_axes_deg: float = Field(12.0, ge=0, lt=90, description="... within this angle (deg); 0: every ICP point.")
     polish_min_share: float = Field(0.25, ge=0, le=1, description="... unless fewer than this share of the probe "
                                     "points qualify (then every ICP point).")

@@ -389,7 +389,7 @@ def test_polish_on_the_dominant_planes_brings_a_real_revisit_under_3_cm():
 
     def rms(m):
         return float(np.sqrt(np.mean(_structure_residuals(ref_struct, res_struct, m)[0] ** 2)))
-    al = align_scans(a, b, AlignmentConfig())
+    al = align_scans(a, b, AlignmentConfig(polish_axes=3))    # off by default: the real suite's detection
     every = align_scans(a, b, AlignmentConfig(polish_axes=0))
     best = rms(best_structure_fit(ref_struct, res_struct, al.matrix))
     assert rms(al.matrix) <= 0.030 and rms(al.matrix) < best + 0.001, (rms(al.matrix), best)
@@ -410,13 +410,13 @@ def test_polish_source_keeps_the_points_on_the_dominant_planes(synth_scans):
     turn = np.eye(4)
     turn[:3, :3] = Rotation.from_euler("z", 30, degrees=True).as_matrix()
     for m in (np.eye(4), turn):      # the normals are compared after m turns them
-        got = np.asarray(_polish_source(res, pick, nrm, axes, m, AlignmentConfig(), fallback).points)
+        got = np.asarray(_polish_source(res, pick, nrm, axes, m, AlignmentConfig(polish_axes=3), fallback).points)
         sel = cKDTree(got).query(xyz[pick])[0] == 0       # the probe points it kept
         turned = nrm[sel] @ m[:3, :3].T
         assert 100 < sel.sum() < len(pick) and len(got) == sel.sum()
         assert (np.abs(turned @ np.array(axes).T).max(axis=1) > np.cos(np.radians(12.0)) - 1e-9).all()
     assert _polish_source(res, pick, nrm, axes, np.eye(4), AlignmentConfig(polish_axes=0), fallback) is fallback
-    assert _polish_source(res, pick, nrm, axes, np.eye(4), AlignmentConfig(polish_min_share=1.0),
+    assert _polish_source(res, pick, nrm, axes, np.eye(4), AlignmentConfig(polish_axes=3, polish_min_share=1.0),
                           fallback) is fallback
 
 
