@@ -303,10 +303,11 @@ class ObjectsConfig(_Strict):
     grow_moved: bool = Field(True, description="Grow a moved object by the points of its extent that its motion "
                              "explains (after a small motion most of it is consistent with no motion too).")
     grow_min_overlap: float = Field(
-        0.05, ge=0, le=1, description="With grow_moved: only a move whose two places overlap grows (at least "
-        "this share of its rescan side, where it stands, within voxel_size of its reference side, where it stood); "
+        0.0, ge=0, le=1, description="With grow_moved: only a move whose two places overlap grows (the plan-view "
+        "boxes of its extent where it stood and where it stands share at least this part of the smaller one); "
         "a move clear of its old place has both places changed whole, and growth only takes in touching "
-        "neighbours. 0 = every move grows. Ours.")
+        "neighbours. 0 = every move grows (default: at 0.05 the real suite's precision is 0.96 instead of 0.95, but "
+        "synthetic small moves lose 0.03 mean IoU where a move's extent is a thin slab). Ours.")
     observed_share: float = Field(
         0.5, ge=0, le=1, description="A removed (added) object is kept only when at least this share of its "
         "unchanged surroundings is in the rescan (reference) too: where the other scan merely ends (part of "

@@ -841,9 +841,10 @@ def _grow_moved(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, ref_points: np.nd
 
     After a small motion most of an object lies where it lay before: those points are
     consistent with no motion too, so step 3 leaves them static and the object is found as
-    two slabs. Only such moves grow: one with less than ``grow_min_overlap`` of its rescan side
-    (where it stands) within ``voxel_size`` of its reference side (where it stood) left its old
-    place, both its places are changed whole, and growth would only take in neighbours. Its extent in the reference frame is the bounding box of its reference side
+    two slabs. Only such moves grow: one whose extent where it stands (its reference side and its
+    rescan side carried back, moved by ``m``) overlaps its extent where it stood by less than
+    ``grow_min_overlap`` of the smaller one (plan-view bounding boxes) left its old place, both
+    its places are changed whole, and growth would only take in neighbours. Its extent in the reference frame is the bounding box of its reference side
     and its rescan side moved back by ``m^-1``; every reference point inside it (1 cm margin)
     that ``m`` carries within ``icp_distance`` of the rescan joins the reference side, and
     likewise for the rescan side; floor points (``support``, :func:`support_mask`) never join: a
@@ -853,10 +854,16 @@ def _grow_moved(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, ref_points: np.nd
     d, margin = config.icp_distance, 0.01
     inv = np.linalg.inv(m)
     if config.grow_min_overlap > 0 and len(ia) and len(ib):
-        # a move clear of its old place: both places are changed whole, growth only takes in neighbours
-        new_place = res_points[ib][:: max(1, len(ib) // 2000)]
-        near = cKDTree(ref_points[ia]).query(new_place, distance_upper_bound=config.voxel_size)[0] < np.inf
-        if near.mean() < config.grow_min_overlap:
+        # a move clear of its old place: both places are changed whole, growth only takes in neighbours.
+        # The object's extent where it stood (its reference side and its rescan side carried back)
+        # against that extent where it stands, as plan-view boxes
+        ext = np.concatenate([ref_points[ia], transform_points(inv, res_points[ib])])
+        old, new = ext[:, :2], transform_points(m, ext)[:, :2]
+        lo = np.maximum(old.min(axis=0), new.min(axis=0))
+        hi = np.minimum(old.max(axis=0), new.max(axis=0))
+        inter = float(np.prod(np.clip(hi - lo, 0, None)))
+        area = min(float(np.prod(old.max(axis=0) - old.min(axis=0))), float(np.prod(new.max(axis=0) - new.min(axis=0))))
+        if inter < config.grow_min_overlap * max(area, 1e-12):
             return np.sort(ia), np.sort(ib)
     out = []
     floors = support if support is not None else (np.zeros(len(ref_points), bool), np.zeros(len(res_points), bool))

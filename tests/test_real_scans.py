@@ -486,7 +486,8 @@ def test_step4_a_move_that_one_scan_no_longer_holds_is_dropped(crop):
 def test_step4_a_move_clear_of_its_old_place_does_not_grow_into_its_neighbours(crop):
     # growth makes a small move whole (its body lies where it lay); a move clear of its old place
     # has both places changed whole, and growing it only takes in what stands by it: here 59 points
-    # of the real table's neighbours (real suite: touching-scene0002_01-7036 precision 0.82 -> 0.97)
+    # of the real table's neighbours (real suite: touching-scene0002_01-7036 precision 0.82 -> 0.97).
+    # objects.grow_min_overlap is off by default (synthetic small moves), so it is set here
     from pipeline.objects import SUPPORT_BAND, _grow_moved, estimate_normals, floor_height, level
     pts, col, ins, nyu = crop
     inst = np.bincount(ins[nyu == TABLE]).argmax()
@@ -503,7 +504,7 @@ def test_step4_a_move_clear_of_its_old_place_does_not_grow_into_its_neighbours(c
         ia = np.flatnonzero(table)
         ib = np.flatnonzero(cKDTree(transform_points(motion, pts[table])).query(res)[0] < 0.02)
         args = (motion, pts, res, cKDTree(pts), cKDTree(res))
-        ga, gb = _grow_moved(ia, ib, *args, ObjectsConfig(), (support(pts), support(res)))
+        ga, gb = _grow_moved(ia, ib, *args, ObjectsConfig(grow_min_overlap=0.05), (support(pts), support(res)))
         if clear:
             assert np.array_equal(ga, ia) and np.array_equal(gb, ib)
             every, _ = _grow_moved(ia, ib, *args, ObjectsConfig(grow_min_overlap=0), (support(pts), support(res)))
