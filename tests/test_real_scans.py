@@ -127,6 +127,24 @@ def _one_sided(objects) -> list:
     return [o for o in objects if o.change in ("removed", "added")]
 
 
+def _moved_table(crop, shift: float):
+    """The crop's largest real table moved by ``shift`` m along x, rescanned: (table (N,) bool,
+    motion 4x4, rescan points, rescan colours)."""
+    pts, col, ins, nyu = crop
+    table = ins == np.bincount(ins[nyu == TABLE]).argmax()
+    motion = np.eye(4)
+    motion[:3, 3] = [shift, 0.0, 0.0]
+    after = np.concatenate([pts[~table], transform_points(motion, pts[table])])
+    res, res_col = _rescan(after, np.concatenate([col[~table], col[table]]))
+    return table, motion, res, res_col
+
+
+def _floor_support(points: np.ndarray) -> np.ndarray:
+    """(N,) bool: step 4's support (near the floor and level), as extract_objects makes it."""
+    from pipeline.objects import SUPPORT_BAND, estimate_normals, floor_height, level
+    return (np.abs(points[:, 2] - floor_height(points)) < SUPPORT_BAND) & level(estimate_normals(points))
+
+
 OFF = dict(observed_share=0.0, max_continuation=1.0, max_support_share=1.0, floor_observed_share=0.0, max_rest_height=0.0,
            drop_support=False)   # the checks off
 
@@ -424,13 +442,7 @@ def test_step4_an_added_table_is_found_moved_out_of_a_larger_rejected_candidate(
     # "added" only, mean IoU 0.44; with the pairing 0.95, moved, its transform right)
     from pipeline.objects import _pair_with_rejected
     pts, col, ins, nyu = crop
-    inst = np.bincount(ins[nyu == TABLE]).argmax()
-    table = ins == inst
-    motion = np.eye(4)
-    motion[:3, 3] = [0.6, 0.0, 0.0]
-    after = np.concatenate([pts[~table], transform_points(motion, pts[table])])
-    after_col = np.concatenate([col[~table], col[table]])
-    res, res_col = _rescan(after, after_col)
+    table, motion, res, res_col = _moved_table(crop, 0.6)
     new_place = np.flatnonzero(_gaps(res, pts) & (cKDTree(transform_points(motion, pts[table])).query(res)[0] < 0.03))
     near = cKDTree(pts[table]).query(pts)[0] < 0.6
     candidate = np.flatnonzero(near & (table | np.isin(nyu, [1, 3, 16])))   # the table and its neighbours' edges
@@ -455,20 +467,10 @@ def test_step4_a_move_that_one_scan_no_longer_holds_is_dropped(crop):
     # the rule a "moved" object with no rescan point was reported (real suite,
     # removed-scene0001_00-7025: 70 reference points 4-14 cm above the floor, typed moved, its
     # rescan side all floor and trimmed; one of the suite's 7 false objects)
-    from pipeline.objects import SUPPORT_BAND, estimate_normals, final_objects, floor_height, level
-    pts, col, ins, nyu = crop
-    inst = np.bincount(ins[nyu == TABLE]).argmax()
-    table = ins == inst
-    motion = np.eye(4)
-    motion[:3, 3] = [0.6, 0.0, 0.0]
-    after = np.concatenate([pts[~table], transform_points(motion, pts[table])])
-    after_col = np.concatenate([col[~table], col[table]])
-    res, res_col = _rescan(after, after_col)
-
-    def support(p):
-        return (np.abs(p[:, 2] - floor_height(p)) < SUPPORT_BAND) & level(estimate_normals(p))
-
-    sup = (support(pts), support(res))
+    from pipeline.objects import final_objects
+    pts, col, _, _ = crop
+    table, motion, res, res_col = _moved_table(crop, 0.6)
+    sup = (_floor_support(pts), _floor_support(res))
     new_place = cKDTree(transform_points(motion, pts[table])).query(res)[0] < 0.03
     ia = np.flatnonzero(table)
     ib_table = np.flatnonzero(new_place & ~sup[1])
@@ -488,26 +490,18 @@ def test_step4_a_move_clear_of_its_old_place_does_not_grow_into_its_neighbours(c
     # has both places changed whole, and growing it only takes in what stands by it: here 59 points
     # of the real table's neighbours (real suite: touching-scene0002_01-7036 precision 0.82 -> 0.97).
     # objects.grow_min_overlap is off by default (synthetic small moves), so it is set here
-    from pipeline.objects import SUPPORT_BAND, _grow_moved, estimate_normals, floor_height, level
-    pts, col, ins, nyu = crop
-    inst = np.bincount(ins[nyu == TABLE]).argmax()
-    table = ins == inst
-
-    def support(p):
-        return (np.abs(p[:, 2] - floor_height(p)) < SUPPORT_BAND) & level(estimate_normals(p))
-
+    from pipeline.objects import _grow_moved
+    pts = crop[0]
     for shift, clear in ((0.6, True), (0.1, False)):
-        motion = np.eye(4)
-        motion[:3, 3] = [shift, 0.0, 0.0]
-        after = np.concatenate([pts[~table], transform_points(motion, pts[table])])
-        res, _ = _rescan(after, np.concatenate([col[~table], col[table]]))
+        table, motion, res, _ = _moved_table(crop, shift)
         ia = np.flatnonzero(table)
         ib = np.flatnonzero(cKDTree(transform_points(motion, pts[table])).query(res)[0] < 0.02)
         args = (motion, pts, res, cKDTree(pts), cKDTree(res))
-        ga, gb = _grow_moved(ia, ib, *args, ObjectsConfig(grow_min_overlap=0.05), (support(pts), support(res)))
+        sup = (_floor_support(pts), _floor_support(res))
+        ga, gb = _grow_moved(ia, ib, *args, ObjectsConfig(grow_min_overlap=0.05), sup)
         if clear:
             assert np.array_equal(ga, ia) and np.array_equal(gb, ib)
-            every, _ = _grow_moved(ia, ib, *args, ObjectsConfig(grow_min_overlap=0), (support(pts), support(res)))
+            every, _ = _grow_moved(ia, ib, *args, ObjectsConfig(grow_min_overlap=0), sup)
             assert (~table[every]).sum() > 20     # what growing it anyway takes in
         else:
             assert len(gb) > 1.5 * len(ib)        # a small move still grows whole
