@@ -361,7 +361,7 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
     tree_ref, tree_res = cKDTree(ref_points), cKDTree(res_points)
     normals = (estimate_normals(ref_points), estimate_normals(res_points))
     floor_z = (floor_height(ref_points), floor_height(res_points))       # the floor under each point
-    low = tuple(np.abs(p[:, 2] - f) < SUPPORT_BAND for p, f in zip((ref_points, res_points), floor_z))  # near it
+    low = (support_mask(ref_points, floor_z[0]), support_mask(res_points, floor_z[1]))  # near it
     support = (low[0] & level(normals[0]), low[1] & level(normals[1]))    # each scan's floor itself
     sides: list = [None, None]   # each scan's _SideContext, made when a one-sided object first needs it
     found = []   # [change, score, matrix, reference indices, rescan indices]
@@ -538,10 +538,11 @@ def floor_height(points: np.ndarray) -> np.ndarray:
     return floor[flat]
 
 
-def support_mask(points: np.ndarray) -> np.ndarray:
+def support_mask(points: np.ndarray, floor_z: np.ndarray | None = None) -> np.ndarray:
     """(N,) bool: points near the floor (z up), within ``SUPPORT_BAND`` of :func:`floor_height`
-    (the floor, and the lowest few centimetres of what stands on it)."""
-    return np.abs(points[:, 2] - floor_height(points)) < SUPPORT_BAND
+    (the floor, and the lowest few centimetres of what stands on it). floor_z (N,) m: that
+    floor height, when already computed."""
+    return np.abs(points[:, 2] - (floor_height(points) if floor_z is None else floor_z)) < SUPPORT_BAND
 
 
 def level(normals: np.ndarray) -> np.ndarray:
