@@ -302,6 +302,15 @@ class ObjectsConfig(_Strict):
                                   "points lie this close (m) are parts of one object and merged.")
     grow_moved: bool = Field(True, description="Grow a moved object by the points of its extent that its motion "
                              "explains (after a small motion most of it is consistent with no motion too).")
+    grow_hull_margin: float = Field(
+        0.02, ge=0, description="With grow_moved: a move whose changed points were most of the object already "
+        "(see grow_hull_gain) grows only by points within this distance (m) of the convex hull of its points (its "
+        "two sides brought together), not by every point of its bounding box: the table top beside a chair turned "
+        "in place lies in the chair's box, and the turn carries it onto itself. 0 = the box for every move. Ours.")
+    grow_hull_gain: float = Field(
+        1.6, ge=1, description="With grow_hull_margin: the hull applies when growing within the box enlarges the "
+        "move by less than this factor (real turned-scene0006_02: 1.28; the two slabs of a synthetic small move "
+        "grow to 2.0 times their points, and keep the box).")
     grow_min_overlap: float = Field(
         0.0, ge=0, le=1, description="With grow_moved: only a move whose two places overlap grows (the plan-view "
         "boxes of its extent where it stood and where it stands share at least this part of the smaller one); "

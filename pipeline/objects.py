@@ -62,7 +62,7 @@ import numpy as np
 import open3d as o3d
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
+from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from .config import ObjectsConfig
 from .io import transform_points
@@ -849,10 +849,13 @@ def _grow_moved(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, ref_points: np.nd
     and its rescan side moved back by ``m^-1``; every reference point inside it (1 cm margin)
     that ``m`` carries within ``icp_distance`` of the rescan joins the reference side, and
     likewise for the rescan side; floor points (``support``, :func:`support_mask`) never join: a
-    motion along the floor carries the floor onto the floor. ia, ib : indices into ref_points
-    (N_S, 3) / res_points (N_R, 3); m : 4x4 reference -> rescan. Returns the grown (ia, ib), sorted.
+    motion along the floor carries the floor onto the floor. A move whose changed points were most
+    of the object already (the box grows it by less than ``grow_hull_gain``: a turn in place) grows
+    only within ``grow_hull_margin`` of the convex hull of its points: its box also holds what
+    stands beside it. ia, ib : indices into
+    ref_points (N_S, 3) / res_points (N_R, 3); m : 4x4 reference -> rescan. Returns the grown
+    (ia, ib), sorted.
     """
-    d, margin = config.icp_distance, 0.01
     inv = np.linalg.inv(m)
     if config.grow_min_overlap > 0 and len(ia) and len(ib):
         # a move clear of its old place: both places are changed whole, growth only takes in neighbours.
@@ -866,6 +869,21 @@ def _grow_moved(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, ref_points: np.nd
         area = min(float(np.prod(old.max(axis=0) - old.min(axis=0))), float(np.prod(new.max(axis=0) - new.min(axis=0))))
         if inter < config.grow_min_overlap * max(area, 1e-12):
             return np.sort(ia), np.sort(ib)
+    grown = _grow_sides(ia, ib, m, inv, ref_points, res_points, tree_ref, tree_res, config, support, False)
+    if config.grow_hull_margin > 0 and len(grown[0]) + len(grown[1]) < config.grow_hull_gain * (len(ia) + len(ib)):
+        # the changed points were most of the object already (a turn in place, not the two slabs of
+        # a small move, which the box grows to several times their size): what the box adds is
+        # mostly what stands beside the object, and growth keeps to the convex hull of its points
+        grown = _grow_sides(ia, ib, m, inv, ref_points, res_points, tree_ref, tree_res, config, support, True)
+    return grown
+
+
+def _grow_sides(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, inv: np.ndarray, ref_points: np.ndarray,
+                res_points: np.ndarray, tree_ref: cKDTree, tree_res: cKDTree, config: ObjectsConfig,
+                support: tuple[np.ndarray, np.ndarray] | None, hull: bool) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_grow_moved`'s growth of both sides (``inv`` = m^-1), within the box of the object's
+    extent, and with ``hull`` also within ``grow_hull_margin`` of the convex hull of its points."""
+    d, margin = config.icp_distance, 0.01
     out = []
     floors = support if support is not None else (np.zeros(len(ref_points), bool), np.zeros(len(res_points), bool))
     for own, other, pts, opts, t, back, tree_own, tree_other, floor in (
@@ -889,9 +907,24 @@ def _grow_moved(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, ref_points: np.nd
         near = np.asarray(tree_own.query_ball_point(centre, float(np.linalg.norm(half))), dtype=np.int64)
         inside = near[np.all(np.abs(pts[near] @ frame.T - centre_l) <= half, axis=1)]
         inside = inside[~floor[inside]]
+        if hull:
+            inside = inside[_in_hull(both, pts[inside], config.grow_hull_margin)]
         ok = tree_other.query(transform_points(t, pts[inside]), distance_upper_bound=d)[0] < np.inf
         out.append(np.union1d(own, inside[ok]))
     return out[0], out[1]
+
+
+def _in_hull(body: np.ndarray, points: np.ndarray, margin: float) -> np.ndarray:
+    """(P,) bool: ``points`` (P, 3) within ``margin`` (m) of the convex hull of ``body`` (B, 3) or
+    inside it; all True when the hull is degenerate (flat or too few points)."""
+    if len(points) == 0 or len(body) < 5:
+        return np.ones(len(points), dtype=bool)
+    try:
+        hull = ConvexHull(body[:: max(1, len(body) // 4000)])
+    except QhullError:
+        return np.ones(len(points), dtype=bool)
+    # facet planes n.x + c <= 0 inside (unit outward normals)
+    return np.all(points @ hull.equations[:, :3].T + hull.equations[:, 3] <= margin, axis=1)
 
 
 def split_by_partners(points: np.ndarray, comp: np.ndarray, other: np.ndarray, other_comp: np.ndarray,

@@ -505,3 +505,37 @@ def test_step4_a_move_clear_of_its_old_place_does_not_grow_into_its_neighbours(c
             assert (~table[every]).sum() > 20     # what growing it anyway takes in
         else:
             assert len(gb) > 1.5 * len(ib)        # a small move still grows whole
+
+
+def test_step4_a_chair_turned_in_place_does_not_grow_into_the_table_it_touches():
+    # a real chair against a table, turned in place by 60 deg: growth takes the points of the
+    # chair's extent that the turn carries onto the rescan, and the table top inside the chair's
+    # bounding box is carried onto itself. Its changed points are most of it (the box would grow
+    # them by less than grow_hull_gain), so growth keeps within the convex hull of the chair (its two
+    # sides brought together) and leaves most of the table out (whole real suite: mean IoU
+    # 0.89 -> 0.90, precision 0.95 -> 0.96; moved-scene0002_01 0.87 -> 0.93, touching-scene0008_00
+    # 0.92 -> 0.97)
+    from pipeline.evaluation.realscan import clearance
+    from pipeline.objects import _grow_moved
+    pts, col, ins, nyu = _room("scene0006_02", (-1.07, 0.21), 1.2)
+    chair = ins == 7
+    assert chair.sum() > 300 and np.isin(nyu[~chair], [TABLE]).any()
+    c = pts[chair].mean(axis=0)
+    a = np.radians(60)
+    turn = np.eye(4)
+    turn[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+    turn[:3, 3] = c - turn[:3, :3] @ c
+    placed = transform_points(turn, pts[chair])
+    assert clearance(placed, pts[~chair & (nyu != 2)]) >= 0.01    # it touches, it does not interpenetrate
+    assert clearance(pts[chair], pts[~chair & (nyu == TABLE)]) < 0.03
+    res, res_col = _rescan(np.concatenate([pts[~chair], placed]), np.concatenate([col[~chair], col[chair]]))
+    res_chair = cKDTree(placed).query(res)[0] < 0.03
+    ia, ib = np.flatnonzero(chair), np.flatnonzero(res_chair)   # step 1 flags most of a turned chair
+    sup = (_floor_support(pts), _floor_support(res))
+    args = (turn, pts, res, cKDTree(pts), cKDTree(res))
+    box_a, box_b = _grow_moved(ia, ib, *args, ObjectsConfig(grow_hull_margin=0.0), sup)
+    hull_a, hull_b = _grow_moved(ia, ib, *args, ObjectsConfig(), sup)
+    extra = lambda ga, gb: (~chair[ga]).sum() + (~res_chair[gb]).sum()   # noqa: E731
+    assert extra(box_a, box_b) > 300                         # the box takes the table top in
+    assert extra(hull_a, hull_b) < 0.5 * extra(box_a, box_b)
+    assert res_chair[hull_b].sum() == res_chair.sum()   # the chair itself stays whole
