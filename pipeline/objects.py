@@ -842,19 +842,19 @@ def _grow_moved(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, ref_points: np.nd
 
     After a small motion most of an object lies where it lay before: those points are
     consistent with no motion too, so step 3 leaves them static and the object is found as
-    two slabs. Only such moves grow: one whose extent where it stands (its reference side and its
-    rescan side carried back, moved by ``m``) overlaps its extent where it stood by less than
-    ``grow_min_overlap`` of the smaller one (plan-view bounding boxes) left its old place, both
-    its places are changed whole, and growth would only take in neighbours. Its extent in the reference frame is the bounding box of its reference side
-    and its rescan side moved back by ``m^-1``; every reference point inside it (1 cm margin)
-    that ``m`` carries within ``icp_distance`` of the rescan joins the reference side, and
-    likewise for the rescan side; floor points (``support``, :func:`support_mask`) never join: a
-    motion along the floor carries the floor onto the floor. A move whose changed points were most
-    of the object already (the box grows it by less than ``grow_hull_gain``: a turn in place) grows
-    only within ``grow_hull_margin`` of the convex hull of its points: its box also holds what
-    stands beside it. ia, ib : indices into
-    ref_points (N_S, 3) / res_points (N_R, 3); m : 4x4 reference -> rescan. Returns the grown
-    (ia, ib), sorted.
+    two slabs, so the object grows. Its extent in the reference frame is the bounding box of its
+    reference side and its rescan side moved back by ``m^-1``; every reference point inside it
+    (1 cm margin) that ``m`` carries within ``icp_distance`` of the rescan joins the reference
+    side, and likewise for the rescan side; floor points (``support``, :func:`support_mask`) never
+    join: a motion along the floor carries the floor onto the floor. A move whose changed points
+    were most of the object already (the box grows it by less than ``grow_hull_gain``: a turn in
+    place) takes only the points within ``grow_hull_margin`` of the convex hull of its points: its
+    box also holds what stands beside it. A move whose extent where it stands (its reference side
+    and its rescan side carried back, moved by ``m``) overlaps its extent where it stood by less
+    than ``grow_min_overlap`` of the smaller one (plan-view bounding boxes) does not grow: it left
+    its old place, both its places are changed whole, and growth would only take in neighbours.
+    ia, ib : indices into ref_points (N_S, 3) / res_points (N_R, 3); m : 4x4 reference -> rescan.
+    Returns the grown (ia, ib), sorted.
     """
     inv = np.linalg.inv(m)
     if config.grow_min_overlap > 0 and len(ia) and len(ib):
@@ -869,20 +869,23 @@ def _grow_moved(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, ref_points: np.nd
         area = min(float(np.prod(old.max(axis=0) - old.min(axis=0))), float(np.prod(new.max(axis=0) - new.min(axis=0))))
         if inter < config.grow_min_overlap * max(area, 1e-12):
             return np.sort(ia), np.sort(ib)
-    grown = _grow_sides(ia, ib, m, inv, ref_points, res_points, tree_ref, tree_res, config, support, False)
-    if config.grow_hull_margin > 0 and len(grown[0]) + len(grown[1]) < config.grow_hull_gain * (len(ia) + len(ib)):
+    sides = _box_growth(ia, ib, m, inv, ref_points, res_points, tree_ref, tree_res, config, support)
+    if config.grow_hull_margin > 0 and (sum(len(np.union1d(own, add)) for own, add, _ in sides)
+                                        < config.grow_hull_gain * (len(ia) + len(ib))):
         # the changed points were most of the object already (a turn in place, not the two slabs of
         # a small move, which the box grows to several times their size): what the box adds is
         # mostly what stands beside the object, and growth keeps to the convex hull of its points
-        grown = _grow_sides(ia, ib, m, inv, ref_points, res_points, tree_ref, tree_res, config, support, True)
-    return grown
+        sides = [(own, add[_in_hull(body, pts[add], config.grow_hull_margin)], body)
+                 for (own, add, body), pts in zip(sides, (ref_points, res_points))]
+    return np.union1d(sides[0][0], sides[0][1]), np.union1d(sides[1][0], sides[1][1])
 
 
-def _grow_sides(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, inv: np.ndarray, ref_points: np.ndarray,
+def _box_growth(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, inv: np.ndarray, ref_points: np.ndarray,
                 res_points: np.ndarray, tree_ref: cKDTree, tree_res: cKDTree, config: ObjectsConfig,
-                support: tuple[np.ndarray, np.ndarray] | None, hull: bool) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_grow_moved`'s growth of both sides (``inv`` = m^-1), within the box of the object's
-    extent, and with ``hull`` also within ``grow_hull_margin`` of the convex hull of its points."""
+                support: tuple[np.ndarray, np.ndarray] | None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """:func:`_grow_moved`'s growth within the box of the object's extent (``inv`` = m^-1): per side
+    (reference, rescan), (its indices, the indices the box adds, the object's points in that
+    side's frame (its own side and the other side carried over), (K, 3))."""
     d, margin = config.icp_distance, 0.01
     out = []
     floors = support if support is not None else (np.zeros(len(ref_points), bool), np.zeros(len(res_points), bool))
@@ -890,7 +893,7 @@ def _grow_sides(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, inv: np.ndarray, 
             (ia, ib, ref_points, res_points, m, inv, tree_ref, tree_res, floors[0]),
             (ib, ia, res_points, ref_points, inv, m, tree_res, tree_ref, floors[1])):
         if not len(own) or not len(other):
-            out.append(own)
+            out.append((own, own[:0], pts[own]))
             continue
         both = np.concatenate([pts[own], transform_points(back, opts[other])])
         # the box is aligned with the footprint's principal axes and starts 2 cm above the
@@ -907,11 +910,9 @@ def _grow_sides(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, inv: np.ndarray, 
         near = np.asarray(tree_own.query_ball_point(centre, float(np.linalg.norm(half))), dtype=np.int64)
         inside = near[np.all(np.abs(pts[near] @ frame.T - centre_l) <= half, axis=1)]
         inside = inside[~floor[inside]]
-        if hull:
-            inside = inside[_in_hull(both, pts[inside], config.grow_hull_margin)]
         ok = tree_other.query(transform_points(t, pts[inside]), distance_upper_bound=d)[0] < np.inf
-        out.append(np.union1d(own, inside[ok]))
-    return out[0], out[1]
+        out.append((own, inside[ok], both))
+    return out
 
 
 def _in_hull(body: np.ndarray, points: np.ndarray, margin: float) -> np.ndarray:
