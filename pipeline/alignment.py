@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import open3d as o3d
@@ -556,9 +557,42 @@ def fpfh_ransac(ref: o3d.geometry.PointCloud, res: o3d.geometry.PointCloud, cfg:
 # the stage
 
 
+class ReferenceCloud(NamedTuple):
+    """The reference's side of :func:`align_scans`, which depends on the reference and the config
+    alone (a scene computes it once): the thinned cloud's ``points`` (N, 3) m and unit ``normals``
+    (N, 3); the ICP screening's coarse target, ``coarse_points`` (C, 3) and ``coarse_normals``
+    (C, 3); ``tree`` the cKDTree of ``points``; ``axes`` its dominant normal directions."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    coarse_points: np.ndarray
+    coarse_normals: np.ndarray
+    tree: cKDTree
+    axes: list
+
+
+def reference_cloud(ref_points: np.ndarray, cfg: AlignmentConfig) -> ReferenceCloud:
+    """:class:`ReferenceCloud` of the (N, 3) reference points (m) under ``cfg``."""
+    ref = voxel_cloud(ref_points, cfg.voxel, cfg.max_points, cfg.normal_radius, cfg.seed)
+    # the target of the screening ICP runs (10 cm correspondences): the reference on a grid twice
+    # as coarse, normals averaged; a quarter of the points to search makes each run 2-3 times faster
+    coarse = ref.voxel_down_sample(2 * cfg.voxel)
+    coarse.normalize_normals()
+    xyz, normals = np.asarray(ref.points).copy(), np.asarray(ref.normals).copy()
+    # the reference's dominant normal directions: candidates of its up, and the polish's planes
+    return ReferenceCloud(xyz, normals, np.asarray(coarse.points).copy(), np.asarray(coarse.normals).copy(),
+                          cKDTree(xyz), _normal_axes(normals, np.cos(np.radians(15))))
+
+
+def _cloud(points: np.ndarray, normals: np.ndarray) -> o3d.geometry.PointCloud:
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pcd.normals = o3d.utility.Vector3dVector(normals)
+    return pcd
+
+
 def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentConfig,
                 ref_spacing: float | None = None, res_spacing: float | None = None,
-                up_reference: UpEstimate | None = None) -> Alignment:
+                up_reference: UpEstimate | None = None, reference: ReferenceCloud | None = None) -> Alignment:
     """The rescan -> reference rigid transform that lines the scans up (see the module docstring).
 
     ref_points (N, 3), res_points (M, 3) : working points in metres (the rescan already moved by
@@ -566,6 +600,7 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
     cfg : :class:`~pipeline.config.AlignmentConfig`.
     ref_spacing, res_spacing : point spacings (m) for the units check (None: skipped).
     up_reference : the reference's up when known otherwise (e.g. from the poses).
+    reference : :func:`reference_cloud` of ``ref_points`` and ``cfg`` when already made.
 
     Both scans are thinned to ``cfg.voxel`` (at most ``cfg.max_points`` each, with normals); the
     ICP runs a seeded subsample of ``cfg.icp_points`` rescan points against all reference points,
@@ -575,7 +610,9 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
     t0 = time.perf_counter()
     if cfg.check_units and ref_spacing is not None and res_spacing is not None:
         check_units(ref_points, res_points, ref_spacing, res_spacing, cfg)
-    ref = voxel_cloud(ref_points, cfg.voxel, cfg.max_points, cfg.normal_radius, cfg.seed)
+    if reference is None:
+        reference = reference_cloud(ref_points, cfg)
+    ref = _cloud(reference.points, reference.normals)
     # the rescan's normals only where they are used (the overlap probe, its up and wall directions;
     # the ICP moves it onto the reference's normals): pca_normals below
     res = voxel_cloud(res_points, cfg.voxel, cfg.max_points, cfg.normal_radius, cfg.seed + 1, normals=False)
@@ -587,13 +624,9 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
 
     src = res.select_by_index(subsample(len(res_xyz), cfg.icp_points).tolist())
     screen = res.select_by_index(subsample(len(res_xyz), cfg.screen_points).tolist())
-    # the target of the screening ICP runs (10 cm correspondences): the reference on a grid twice
-    # as coarse, normals averaged; a quarter of the points to search makes each run 2-3 times faster
-    ref_coarse = ref.voxel_down_sample(2 * cfg.voxel)
-    ref_coarse.normalize_normals()
-    ref_tree, res_tree = cKDTree(ref_xyz), cKDTree(res_xyz)
-    # the reference's dominant normal directions: candidates of its up, and the polish's planes
-    ref_axes = _normal_axes(np.asarray(ref.normals), np.cos(np.radians(15)))
+    ref_coarse = _cloud(reference.coarse_points, reference.coarse_normals)
+    ref_tree, res_tree = reference.tree, cKDTree(res_xyz)
+    ref_axes = reference.axes
     up_ref = up_reference or estimate_up(ref_xyz, np.asarray(ref.normals), axes=ref_axes)
     ref_side = np.nonzero(np.abs(_mm(np.asarray(ref.normals), up_ref.vector)) < 0.5)[0]
     ref_probe = ref_xyz[ref_side[subsample(len(ref_side), cfg.probe_points)]]

@@ -119,12 +119,14 @@ def detect_initial_changes(reference: Scan, rescan: Scan, cameras: list[Camera],
                            config: DetectionConfig | None = None,
                            progress: Callable[[float], None] | None = None,
                            depths: tuple[list[np.ndarray], list[np.ndarray]] | None = None,
-                           coverage: float | None = None) -> InitialDetections:
+                           coverage: float | None = None,
+                           trees: tuple[cKDTree, cKDTree] | None = None) -> InitialDetections:
     """Step 1 on two aligned scans seen from ``cameras`` (see module docstring).
 
     ``depths`` may pass pre-rendered (reference, rescan) depth lists; else they are rendered.
     ``coverage`` may pass :func:`reference_coverage` of this reference, these cameras and its
     depths (it depends on the reference alone: a scene caches it); else it is computed.
+    ``trees`` may pass the (reference, rescan) cKDTrees of the scans' points; else they are built.
     ``progress`` receives the fraction of this step done.
     """
     config = config or DetectionConfig()
@@ -152,7 +154,7 @@ def detect_initial_changes(reference: Scan, rescan: Scan, cameras: list[Camera],
                 out.append(np.column_stack([backproject(depth, cam, nearer), depth[nearer]]))
     if progress:
         progress(0.9)
-    ref_tree, res_tree = cKDTree(reference.points), cKDTree(rescan.points)
+    ref_tree, res_tree = trees if trees is not None else (cKDTree(reference.points), cKDTree(rescan.points))
     tolerance = surface_gap_tolerance(reference.points, rescan.points, ref_tree, res_tree, config)
     ref_changed = changed_scan_points(reference, ref_tree, res_tree, ref_det, tolerance, config)
     res_changed = changed_scan_points(rescan, res_tree, ref_tree, res_det, tolerance, config)

@@ -263,13 +263,31 @@ class _UnionFind:
         self.parent[self.find(i)] = self.find(j)
 
 
+@dataclass(frozen=True)
+class ScanGeometry:
+    """What step 4 needs of a whole scan besides its points: ``tree`` its cKDTree, ``normals``
+    (N, 3) (:func:`estimate_normals`) and ``floor_z`` (N,) m (:func:`floor_height`). It depends on
+    that scan alone, so a scene computes the reference's once (:func:`scan_geometry`)."""
+
+    tree: cKDTree
+    normals: np.ndarray
+    floor_z: np.ndarray
+
+
+def scan_geometry(points: np.ndarray, tree: cKDTree | None = None) -> ScanGeometry:
+    """:class:`ScanGeometry` of the (N, 3) ``points`` (m, z up); ``tree``: their cKDTree if built."""
+    return ScanGeometry(cKDTree(points) if tree is None else tree, estimate_normals(points), floor_height(points))
+
+
 def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_changed: np.ndarray,
                     res_points: np.ndarray, res_colors: np.ndarray | None, res_changed: np.ndarray,
-                    transforms: list[np.ndarray], config: ObjectsConfig | None = None) -> list[ChangedObject]:
+                    transforms: list[np.ndarray], config: ObjectsConfig | None = None,
+                    geometry: tuple[ScanGeometry, ScanGeometry] | None = None) -> list[ChangedObject]:
     """Step 4 (see module docstring).
 
     ref_points (N_S, 3), ref_changed (N_S,) bool; res_points (N_R, 3), res_changed (N_R,) bool;
-    transforms: 4x4 reference -> rescan. Returns objects ordered by size, ids 0..
+    transforms: 4x4 reference -> rescan. ``geometry``: both scans' :class:`ScanGeometry` when
+    already made (else made here). Returns objects ordered by size, ids 0..
     """
     config = config or ObjectsConfig()
     ri, si = np.flatnonzero(ref_changed), np.flatnonzero(res_changed)
@@ -358,9 +376,11 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
         cands.append([ia, ib])
     cands = _pair_one_sided(cands, ref_points, res_points, ref_colors, res_colors, config)
 
-    tree_ref, tree_res = cKDTree(ref_points), cKDTree(res_points)
-    normals = (estimate_normals(ref_points), estimate_normals(res_points))
-    floor_z = (floor_height(ref_points), floor_height(res_points))       # the floor under each point
+    if geometry is None:
+        geometry = (scan_geometry(ref_points), scan_geometry(res_points))
+    tree_ref, tree_res = geometry[0].tree, geometry[1].tree
+    normals = (geometry[0].normals, geometry[1].normals)
+    floor_z = (geometry[0].floor_z, geometry[1].floor_z)       # the floor under each point
     low = (support_mask(ref_points, floor_z[0]), support_mask(res_points, floor_z[1]))  # near it
     support = (low[0] & level(normals[0]), low[1] & level(normals[1]))    # each scan's floor itself
     sides: list = [None, None]   # each scan's _SideContext, made when a one-sided object first needs it

@@ -23,13 +23,14 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from .alignment import Alignment, UpEstimate, align_scans, rotation_onto, unit_spacing, up_from_poses
+from .alignment import (Alignment, UpEstimate, align_scans, reference_cloud, rotation_onto, unit_spacing,
+                        up_from_poses)
 from .config import PipelineConfig
 from .detection import detect_initial_changes, reference_coverage, render_depths
 from .errors import InputError
 from .features import get_descriptor
 from .io import frame_views, load_scan, load_transform, thin_points, transform_points
-from .objects import ChangedObject, extract_objects
+from .objects import ChangedObject, ScanGeometry, estimate_normals, extract_objects, floor_height
 from .optimization import SideGraph, optimize
 from .registration import RigidTransform, dominant_transforms
 from .result import ChangeResult
@@ -224,10 +225,11 @@ class _Run:
         self.stage_time["load"] = ta - t0
         prog.stage("alignment")   # from the given transform, if any; never moves the reference
         up_ref = self.refcache.get("up", cfg) if self.refcache is not None else None
+        ref_cloud = self._reference_product("alignment", lambda: reference_cloud(self.ref.points, cfg.alignment))
         self.alignment: Alignment = align_scans(self.ref.points, res.points, cfg.alignment,
                                                 unit_spacing(self.ref.spacing, self.ref.vertices, self.ref.triangles),
                                                 unit_spacing(res.spacing, res.vertices, res.triangles),
-                                                up_reference=up_ref)
+                                                up_reference=up_ref, reference=ref_cloud)
         if self.refcache is not None and up_ref is None:
             self.refcache.put("up", cfg, self.alignment.up_reference)
         if self.alignment.method not in ("identity", "off"):
@@ -266,6 +268,7 @@ class _Run:
         self.stage_time["views"] = time.perf_counter() - t1
         self._cache: dict = {}
         self._nested: list[float] = []
+        self._trees: tuple[cKDTree, cKDTree] | None = None
 
     def _reference_product(self, name: str, compute, framed: bool = False, when: bool = True):
         """``compute()``, or the reference cache's copy of it (stored on a miss). ``framed``: the
@@ -300,6 +303,25 @@ class _Run:
                 self._nested[-1] += elapsed
         return self._cache[name]
 
+    def trees(self) -> tuple[cKDTree, cKDTree]:
+        """The (reference, rescan) cKDTrees of the working points, built once per run (the
+        reference's once per scene) and shared by steps 1, 3 and 4."""
+        if self._trees is None:
+            self._trees = (self._reference_product("tree", lambda: cKDTree(self.ref.points), framed=True),
+                           cKDTree(self.res.points))
+        return self._trees
+
+    def geometry(self) -> tuple[ScanGeometry, ScanGeometry]:
+        """Step 4's :class:`~pipeline.objects.ScanGeometry` of both scans (the reference's once per scene)."""
+        if "geometry" not in self._cache:
+            tree_ref, tree_res = self.trees()
+            normals, floor_z = self._reference_product(
+                "geometry", lambda: (estimate_normals(self.ref.points), floor_height(self.ref.points)), framed=True)
+            self._cache["geometry"] = (ScanGeometry(tree_ref, normals, floor_z),
+                                       ScanGeometry(tree_res, estimate_normals(self.res.points),
+                                                    floor_height(self.res.points)))
+        return self._cache["geometry"]
+
     def initial(self):
         def render():
             det, ref, res, prog = self.cfg.detection, self.ref, self.res, self.prog
@@ -320,7 +342,7 @@ class _Run:
                 "coverage", lambda: reference_coverage(self.ref, depths[0], self.cameras), framed=True,
                 when=self.pose_source == "generated")
             initial = detect_initial_changes(self.ref, self.res, self.cameras, self.cfg.detection,
-                                             self.prog.report, depths=depths, coverage=coverage)
+                                             self.prog.report, depths=depths, coverage=coverage, trees=self.trees())
             if initial.valid_pixels == 0:
                 raise InputError("poses: no view sees both scans (the scans do not overlap in any view)",
                                  "poses_see_nothing")
@@ -419,16 +441,21 @@ class _Run:
         def run():
             (sv_ref, sv_res), initial = self.supervoxels(), self.initial()
             ref, res = self.ref, self.res
-            g_ref = SideGraph(ref.points, sv_ref.labels, sv_ref.edges, initial.reference_changed, cKDTree(res.points))
-            g_res = SideGraph(res.points, sv_res.labels, sv_res.edges, initial.rescan_changed, cKDTree(ref.points))
+            tree_ref, tree_res = self.trees()
+            g_ref = SideGraph(ref.points, sv_ref.labels, sv_ref.edges, initial.reference_changed, tree_res)
+            g_res = SideGraph(res.points, sv_res.labels, sv_res.edges, initial.rescan_changed, tree_ref)
             lab_ref, lab_res = optimize(g_ref, g_res, [t.matrix for t in transforms], self.cfg.optimization)
             return lab_ref.changed[sv_ref.labels], lab_res.changed[sv_res.labels]
         return self._once(key, run, needs=[self.supervoxels, self.initial])
 
     def objects(self, changed: tuple[np.ndarray, np.ndarray], mats: list[np.ndarray], key: str):
         ref, res = self.ref, self.res
-        return self._once(key, lambda: extract_objects(ref.points, ref.colors, changed[0], res.points, res.colors,
-                                                       changed[1], mats, self.cfg.objects))
+
+        def run():
+            geometry = self.geometry() if changed[0].any() or changed[1].any() else None
+            return extract_objects(ref.points, ref.colors, changed[0], res.points, res.colors, changed[1], mats,
+                                   self.cfg.objects, geometry=geometry)
+        return self._once(key, run)
 
     def method(self, name: str, gt_transforms=None) -> tuple[list, list[RigidTransform], dict, list[str]]:
         """(objects, transforms, match stats, stages used) of one method."""

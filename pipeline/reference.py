@@ -18,6 +18,13 @@ product         what                                           depends on (besid
 ``descriptors`` the reference's side of the matching (points,  ``input``, ``alignment``, ``views``,
                 descriptors), only when it depends on the      ``descriptor``, ``registration``
                 reference alone (below)
+``alignment``   the alignment stage's thinned reference with   ``input``, ``alignment``
+                normals, its coarse copy, kd-tree and dominant
+                normal directions (``alignment.ReferenceCloud``)
+``tree``        the cKDTree of the reference's working points  ``input``, ``alignment``
+                (steps 1, 3 and 4 query it)
+``geometry``    step 4's normals and floor height of every     ``input``, ``alignment``
+                reference point (``objects.ScanGeometry``)
 ==============  =============================================  ==========================================
 
 Each product is stored under a key made of its name, this module's format version, the
@@ -65,6 +72,9 @@ DEPENDS = {
     "coverage": ("input", "alignment", "views", "detection"),
     "thinned": ("input", "alignment", "descriptor"),
     "descriptors": ("input", "alignment", "views", "descriptor", "registration"),
+    "alignment": ("input", "alignment"),
+    "tree": ("input", "alignment"),
+    "geometry": ("input", "alignment"),
 }
 
 

@@ -35,7 +35,8 @@ def _comparable(d: dict) -> dict:
 
 # what a default run stores: every product but the reference's descriptors (by default each side
 # is described near its own detections, which the rescan decides: pipeline/reference.py)
-DEFAULT_PRODUCTS = ["coverage", "depths", "scan", "supervoxels", "thinned", "up", "views"]
+DEFAULT_PRODUCTS = ["alignment", "coverage", "depths", "geometry", "scan", "supervoxels", "thinned", "tree", "up",
+                    "views"]
 
 
 def _stages(ref, res, cache=None, config=None):
@@ -84,6 +85,19 @@ def _assert_same_stages(a, b):
         np.testing.assert_array_equal(x.matrix, y.matrix)
     for la, lb in zip(a._cache["optimization:ours"], b._cache["optimization:ours"]):
         np.testing.assert_array_equal(la, lb)
+    for ga, gb in zip(a.geometry(), b.geometry()):   # step 4's trees, normals and floor heights
+        np.testing.assert_array_equal(ga.tree.data, gb.tree.data)
+        np.testing.assert_array_equal(ga.tree.indices, gb.tree.indices)
+        np.testing.assert_array_equal(ga.normals, gb.normals)
+        np.testing.assert_array_equal(ga.floor_z, gb.floor_z)
+    oa, ob = a._cache["objects:ours"], b._cache["objects:ours"]
+    assert [(o.change, o.score) for o in oa] == [(o.change, o.score) for o in ob]
+    for x, y in zip(oa, ob):
+        for side in ("reference", "rescan"):
+            if getattr(x, side) is not None:
+                np.testing.assert_array_equal(getattr(x, side).points, getattr(y, side).points)
+        if x.transform is not None:
+            np.testing.assert_array_equal(x.transform, y.transform)
 
 
 @needs_data
@@ -201,7 +215,7 @@ def test_scene_cli_history_tracks_and_promote(visits, tmp_path):
         r = _ocm("revisit", scene, folder / f"visit{k}.ply")
         assert f"visit {k} (against visit 0" in r.stdout
         if k > 1:   # the reference's own work comes from the cache
-            assert "reused: coverage, depths, scan, supervoxels, thinned, up, views" in r.stdout
+            assert "reused: alignment, coverage, depths, geometry, scan, supervoxels, thinned, tree, up, views" in r.stdout
     h = json.loads(_ocm("history", scene, "--json").stdout)
     assert [v["visit"] for v in h["visits"]] == [1, 2, 3]
     s1, s2, s3 = (v["summary"] for v in h["visits"])
