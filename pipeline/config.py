@@ -347,6 +347,12 @@ class ObjectsConfig(_Strict):
         "included; a piece a hole in the other scan cut out of a sofa's back or a table's top floats (real "
         "suite at fbec421, the one-sided objects the other checks let through: true ones -0.05-0.18 m above "
         "the floor, 10 of the 14 false ones 0.21-0.87 m). 0 turns the check off. Ours.")
+    base_observed_share: float = Field(
+        0.4, ge=0, le=1, description="A removed (added) object is kept only when the other scan shows what it "
+        "stood on: in at least this share of its footprint's 10 cm cells a point from 10 cm below to 5 cm above "
+        "the object's lowest point (the floor or the desk top, in view once it is gone or before it came); a gap "
+        "in the other scan's coverage takes that surface with it (real suite, the one-sided objects the other "
+        "checks let through: true ones 0.49-1.00, four false ones 0.10-0.33). 0 turns the check off. Ours.")
     max_support_share: float = Field(
         0.3, gt=0, le=1, description="A removed (added) object more than this share of which is support (the "
         "lowest surface, within 5 cm, of its 0.5 m cell: the floor) is dropped: floor revealed where something "

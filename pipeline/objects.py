@@ -578,6 +578,10 @@ def estimate_normals(points: np.ndarray) -> np.ndarray:
     return np.asarray(pcd.normals)
 
 
+BASE_CELL = 0.1    # m: the footprint grid of :meth:`_SideContext.base_observed`
+BASE_BELOW = 0.1   # m: the band around an object's lowest point in which the other scan shows its base
+BASE_ABOVE = 0.05
+
 CONTINUATION_COLOUR = 0.1   # largest colour difference (per channel, [0, 1]) across a continuing surface
 
 
@@ -600,8 +604,9 @@ class _SideContext:
         other scan? Not when the other scan does not cover its place (``observed_share``), when it
         is mostly support (``max_support_share``), when the floor around it is missing from the other
         scan too (``floor_observed_share``), when it is a piece cut out of a surface that goes on
-        unchanged (``max_continuation``), or when it stands on nothing (``max_rest_height``,
-        :meth:`rests`). other_tree: the other scan's cKDTree."""
+        unchanged (``max_continuation``), when it stands on nothing (``max_rest_height``,
+        :meth:`rests`), or when the other scan does not show what it stood on (``base_observed_share``,
+        :meth:`base_observed`). other_tree: the other scan's cKDTree."""
         if config.observed_share > 0 and observed_share(self.points, self.tree, other_tree, index, config) < config.observed_share:
             return False   # the other scan does not cover the place: unobserved, not gone / new
         if self.support[index].mean() > config.max_support_share:
@@ -612,7 +617,27 @@ class _SideContext:
             return False   # a piece cut out of a surface that is still there: a gap, not a change
         if config.max_rest_height > 0 and not self.rests(index, other_tree, config):
             return False   # it stands on nothing: a piece a hole cut out of something higher up
+        if config.base_observed_share > 0 and self.base_observed(index, other_tree) < config.base_observed_share:
+            return False   # the surface it stood on is missing from the other scan too: a gap in coverage
         return True
+
+    def base_observed(self, index: np.ndarray, other_tree: cKDTree) -> float:
+        """Share of the one-sided object's footprint (``BASE_CELL`` xy cells of ``points[index]``, z up)
+        in which the other scan has a point from ``BASE_BELOW`` below to ``BASE_ABOVE`` above the
+        object's lowest point: the floor (or the desk top) it stood on, in view once it is gone, and
+        in view before it came. A gap in the other scan's coverage takes that surface with it."""
+        pts = self.points[index]
+        bottom = float(pts[:, 2].min())
+        key = np.floor(pts[:, :2] / BASE_CELL).astype(np.int64)
+        lo = key.min(axis=0)
+        key -= lo
+        span = key.max(axis=0) + 1
+        cells = np.unique(key[:, 0] * span[1] + key[:, 1])
+        other = other_tree.data
+        band = (other[:, 2] >= bottom - BASE_BELOW) & (other[:, 2] <= bottom + BASE_ABOVE)
+        okey = np.floor(other[band, :2] / BASE_CELL).astype(np.int64) - lo
+        okey = okey[np.all((okey >= 0) & (okey < span), axis=1)]
+        return float(np.isin(cells, okey[:, 0] * span[1] + okey[:, 1]).mean())
 
     def rests(self, index: np.ndarray, other_tree: cKDTree, config: ObjectsConfig) -> bool:
         """Does the one-sided object ``points[index]`` stand on something? Its lowest point is at

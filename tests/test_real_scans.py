@@ -146,7 +146,7 @@ def _floor_support(points: np.ndarray) -> np.ndarray:
 
 
 OFF = dict(observed_share=0.0, max_continuation=1.0, max_support_share=1.0, floor_observed_share=0.0, max_rest_height=0.0,
-           drop_support=False)   # the checks off
+           base_observed_share=0.0, drop_support=False)   # the checks off
 
 
 def _extract(ref, ref_col, res, res_col, **config):
@@ -215,8 +215,8 @@ def test_step4_a_hole_that_takes_the_floor_is_no_removed_object(crop):
     cabinet = pts[nyu == CABINET]
     centre = cabinet[np.argmin(np.abs(cabinet[:, 2] - 0.25))]
     found = _ball_hole(pts, col, centre, 0.35)
-    assert found(observed_share=0.5, max_continuation=0.5, floor_observed_share=0.0)
-    assert not found(observed_share=0.5, max_continuation=0.5, floor_observed_share=0.85)
+    assert found(observed_share=0.5, max_continuation=0.5, floor_observed_share=0.0, base_observed_share=0.0)
+    assert not found(observed_share=0.5, max_continuation=0.5, floor_observed_share=0.85, base_observed_share=0.0)
 
 
 def test_step4_a_hole_through_the_real_table_continues_it(crop):
@@ -241,25 +241,48 @@ def test_step4_a_hole_high_in_real_furniture_stands_on_nothing(crop):
     cabinet = pts[nyu == CABINET]
     centre = cabinet[np.argmin(np.abs(cabinet[:, 2] - 0.8))]
     found = _ball_hole(pts, col, centre, 0.3)
-    assert found(max_continuation=1.0, max_rest_height=0.0)
-    assert not found(max_continuation=1.0)
+    assert found(max_continuation=1.0, max_rest_height=0.0, base_observed_share=0.0)
+    assert not found(max_continuation=1.0, base_observed_share=0.0)
     assert not found()
+
+
+OTHERPROP = 39   # NYU40
+
+
+def test_step4_a_hole_that_takes_what_it_stood_on_is_no_removed_object(crop):
+    # a 0.3 m ball missing from the rescan 0.2 m up through a real box on the floor: the piece it
+    # cuts out passes the other checks (its ring observed, the floor around it mostly there, its
+    # edge not mostly the same surface going on, it stands on the floor), but under it the rescan
+    # holds no floor either: in 0.24 of its footprint's cells a point at the piece's bottom. Taking
+    # an object away shows what it stood on (real suite: true removed / added objects 0.49-1.00,
+    # four of the false ones 0.10-0.33)
+    pts, col, ins, nyu = crop
+    box = pts[nyu == OTHERPROP]
+    centre = box[np.argmin(np.abs(box[:, 2] - 0.2))]
+    found = _ball_hole(pts, col, centre, 0.3)
+    assert found(base_observed_share=0.0)
+    assert not found(base_observed_share=0.4)
+    assert not found()
+
+
+def _without(pts, col, nyu, gone):
+    """(points, colours) of the crop with the points ``gone`` taken away as the real suite removes
+    objects: the floor where they stood is filled (floor-coloured, at the floor height there)."""
+    from pipeline.evaluation.semireal import floor_fill
+    from pipeline.objects import floor_height
+    fill = floor_fill(pts[gone][:, :2], 0.0, point_spacing(pts))
+    fill[:, 2] = np.median(floor_height(pts)[gone])
+    fill_col = np.tile(np.median(col[nyu == 2], axis=0), (len(fill), 1))
+    return np.r_[pts[~gone], fill], np.r_[col[~gone], fill_col]
 
 
 def test_step4_a_removed_real_table_passes_every_check(crop):
     # the checks against holes and coverage gaps, at their defaults, keep a truly removed table;
     # it is removed as the real suite removes objects: the floor where it stood is filled (its
     # instance holds floor-level points at its feet, and taking a table away leaves the floor)
-    from pipeline.evaluation.semireal import floor_fill
-    from pipeline.objects import floor_height
     pts, col, ins, nyu = crop
-    table = np.bincount(ins[nyu == TABLE]).argmax()
-    gone = ins == table
-    spacing = point_spacing(pts)
-    fill = floor_fill(pts[gone][:, :2], 0.0, spacing)
-    fill[:, 2] = np.median(floor_height(pts)[gone])
-    fill_col = np.tile(np.median(col[nyu == 2], axis=0), (len(fill), 1))
-    res, res_col = _rescan(np.r_[pts[~gone], fill], np.r_[col[~gone], fill_col])
+    gone = ins == np.bincount(ins[nyu == TABLE]).argmax()
+    res, res_col = _rescan(*_without(pts, col, nyu, gone))
     det = detect_initial_changes(_scan(pts, col), _scan(res, res_col), _views(pts), DetectionConfig())
     objs = extract_objects(pts, col, det.reference_changed, res, res_col, det.rescan_changed, [], ObjectsConfig())
     removed = [o for o in objs if o.change == "removed"]
@@ -300,7 +323,7 @@ def test_a_y_up_capture_gives_the_z_up_result(crop):
     from pipeline import detect_changes
     pts, col, ins, nyu = crop
     gone = ins == np.bincount(ins[nyu == TABLE]).argmax()
-    res, res_col = _rescan(pts[~gone], col[~gone])
+    res, res_col = _rescan(*_without(pts, col, nyu, gone))
     y_up = np.eye(4)
     y_up[:3, :3] = [[1, 0, 0], [0, 0, 1], [0, -1, 0]]          # z -> y
     cams = _views(pts)
