@@ -370,13 +370,39 @@ def estimate_up(points: np.ndarray, normals: np.ndarray | None = None, voxel: fl
     # the floor itself: a plane fitted (RANSAC, 2 cm) to the parallel-normal points of its layer
     near = (np.abs(_mm(pts, u) - floor_h) < 0.08) & (np.abs(_mm(nrm, u)) > np.cos(np.radians(20)))
     if near.sum() >= 100:
-        o3d.utility.random.seed(0)
-        plane, inl = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[near])).segment_plane(0.02, 3, 300)
-        n = np.asarray(plane[:3], dtype=float)
-        n /= np.linalg.norm(n)
-        if len(inl) >= 0.5 * near.sum() and abs(n @ u) > np.cos(np.radians(10)):
+        n, inliers = plane_ransac(pts[near], 0.02, 300, np.random.default_rng(0))
+        if inliers >= 0.5 * near.sum() and abs(n @ u) > np.cos(np.radians(10)):
             u = n * np.sign(n @ u)
     return UpEstimate(u, "floor", float(1.0 - second / best))
+
+
+def plane_ransac(points: np.ndarray, distance: float, iterations: int,
+                 rng: np.random.Generator) -> tuple[np.ndarray, int]:
+    """(unit normal (3,), inlier count) of the plane through the most of the (N, 3) ``points``
+    (m) within ``distance`` (m): ``iterations`` planes through three points drawn by ``rng`` (the
+    first of the best on a tie), then the least-squares plane of that one's inliers. Open3D's
+    ``segment_plane`` is not reproducible from run to run on several threads even when seeded
+    (isl-org/Open3D#7270): on a real ScanNet room the up it gave, and so the working frame and
+    every later stage, differed in 2 of 10 runs under load, turning a moved chair into removed +
+    added. This one gives the same plane every time."""
+    pts = np.asarray(points, dtype=float)
+    tri = pts[np.stack([rng.choice(len(pts), 3, replace=False) for _ in range(iterations)])]   # (I, 3, 3)
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(normals, axis=1)
+    ok = length > 1e-12
+    normals[ok] /= length[ok, None]
+    offsets = -np.einsum("ij,ij->i", normals, tri[:, 0])
+    counts = np.zeros(iterations, dtype=np.int64)
+    for start in range(0, len(pts), 20000):     # (chunk, I) distances, a chunk at a time
+        counts += (np.abs(pts[start:start + 20000] @ normals.T + offsets) <= distance).sum(axis=0)
+    counts[~ok] = 0
+    best = int(np.argmax(counts))
+    inl = pts[np.abs(pts @ normals[best] + offsets[best]) <= distance]
+    if len(inl) < 3:
+        return normals[best], int(counts[best])
+    centred = inl - inl.mean(axis=0)
+    n = np.linalg.svd(centred, full_matrices=False)[2][2]
+    return n / np.linalg.norm(n), int(counts[best])
 
 
 def refine_axis(normals: np.ndarray, u: np.ndarray, angles_deg=(10.0, 5.0, 3.0)) -> np.ndarray:
@@ -590,6 +616,9 @@ def _cloud(points: np.ndarray, normals: np.ndarray) -> o3d.geometry.PointCloud:
     return pcd
 
 
+MATRIX_DECIMALS = 10   # the applied transform's entries are rounded to this many decimals
+
+
 def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentConfig,
                 ref_spacing: float | None = None, res_spacing: float | None = None,
                 up_reference: UpEstimate | None = None, reference: ReferenceCloud | None = None) -> Alignment:
@@ -726,6 +755,11 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
     ov = overlap(m)
     if name == "icp" and (max_motion(m, res_xyz) <= cfg.keep_motion or fit_cost(m) >= fit_cost(eye)):
         name, m, ov = "identity", eye, ov_eye   # a refinement that fits no closer is not applied
+    # Open3D's threaded ICP differs in the last bits from run to run (~1e-16); the later stages
+    # amplify that (the rescan's descriptors, then which matches are mutual: on a real pair 1 run
+    # in 8 under load lost its transform). Rounded to 1e-10 (m, and per matrix entry) every run
+    # applies the same transform.
+    m = np.round(m, MATRIX_DECIMALS)
     fit, rmse = fit_stats(m)
     conf = _confidence(ov, cfg) * margin
     if ov < cfg.min_overlap:
