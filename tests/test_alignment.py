@@ -228,6 +228,27 @@ def test_up_of_a_synthetic_room_turned_y_up(synth_scans):
     assert up.to_dict()["axis"] == "+y"
 
 
+def test_floor_plane_ransac_finds_the_plane_and_is_reproducible():
+    # the up estimate's floor plane: 60 % of the points on a plane tilted 8 deg, 5 mm noise, the rest
+    # clutter above it; Open3D's segment_plane it replaces is not reproducible on threads
+    from pipeline.alignment import plane_ransac
+    rng = np.random.default_rng(3)
+    n_true = Rotation.from_euler("x", 8, degrees=True).apply([0.0, 0.0, 1.0])
+    a = np.cross(n_true, [1.0, 0, 0])
+    a /= np.linalg.norm(a)
+    b = np.cross(n_true, a)
+    uv = rng.uniform(-2, 2, (3000, 2))
+    floor = uv[:, :1] * a + uv[:, 1:] * b + rng.normal(0, 0.005, (3000, 1)) * n_true
+    clutter = rng.uniform([-2, -2, 0.1], [2, 2, 1.5], (2000, 3))
+    pts = np.vstack([floor, clutter])
+    n, inliers = plane_ransac(pts, 0.02, 300, np.random.default_rng(0))
+    assert np.degrees(np.arccos(min(1.0, abs(n @ n_true)))) < 0.3
+    assert 2900 <= inliers <= 3100
+    again, count = plane_ransac(pts, 0.02, 300, np.random.default_rng(0))
+    np.testing.assert_array_equal(n, again)
+    assert count == inliers
+
+
 def test_up_from_poses_of_upright_cameras():
     from pipeline.views import look_at
     rng = np.random.default_rng(0)
