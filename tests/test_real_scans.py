@@ -202,6 +202,14 @@ def _ball_hole(pts, col, centre, radius):
     return found
 
 
+def _hole_in(crop, nyu_class: int, height: float, radius: float):
+    """:func:`_ball_hole` of a ball of ``radius`` (m) centred on the crop's point of NYU40 class
+    ``nyu_class`` nearest to ``height`` (m) above z = 0."""
+    pts, col, ins, nyu = crop
+    part = pts[nyu == nyu_class]
+    return _ball_hole(pts, col, part[np.argmin(np.abs(part[:, 2] - height))], radius)
+
+
 CABINET = 3   # NYU40
 
 
@@ -211,10 +219,7 @@ def test_step4_a_hole_that_takes_the_floor_is_no_removed_object(crop):
     # is observed and whose edge is not mostly the same surface going on; but the hole took
     # the floor around it too, and taking an object away leaves the floor (real suite: truly
     # removed objects 0.85-1.00 of the floor within 0.5 m observed; 8 of 25 hole pieces under)
-    pts, col, ins, nyu = crop
-    cabinet = pts[nyu == CABINET]
-    centre = cabinet[np.argmin(np.abs(cabinet[:, 2] - 0.25))]
-    found = _ball_hole(pts, col, centre, 0.35)
+    found = _hole_in(crop, CABINET, 0.25, 0.35)
     assert found(observed_share=0.5, max_continuation=0.5, floor_observed_share=0.0, base_observed_share=0.0)
     assert not found(observed_share=0.5, max_continuation=0.5, floor_observed_share=0.85, base_observed_share=0.0)
 
@@ -223,10 +228,7 @@ def test_step4_a_hole_through_the_real_table_continues_it(crop):
     # a 0.45 m ball missing from the rescan through the real table at 0.5 m: the piece it cuts out
     # continues into the rest of the table along more of its cut than 0.45 (on the whole real
     # suite true removals 0.00-0.44, hole pieces that pass the other checks 0.28-0.49)
-    pts, col, ins, nyu = crop
-    table = pts[nyu == TABLE]
-    centre = table[np.argmin(np.abs(table[:, 2] - 0.5))]
-    found = _ball_hole(pts, col, centre, 0.45)
+    found = _hole_in(crop, TABLE, 0.5, 0.45)
     assert found(**{**OFF, "max_continuation": 0.5})
     assert not found(**{**OFF, "max_continuation": 0.45})
 
@@ -237,10 +239,7 @@ def test_step4_a_hole_high_in_real_furniture_stands_on_nothing(crop):
     # surface going on), but its lowest point is 0.5 m above the floor with nothing level under
     # it; furniture goes or comes with its feet (real suite at fbec421: true one-sided objects
     # -0.05-0.18 m above the floor, 10 of the 14 false ones 0.21-0.87 m)
-    pts, col, ins, nyu = crop
-    cabinet = pts[nyu == CABINET]
-    centre = cabinet[np.argmin(np.abs(cabinet[:, 2] - 0.8))]
-    found = _ball_hole(pts, col, centre, 0.3)
+    found = _hole_in(crop, CABINET, 0.8, 0.3)
     assert found(max_continuation=1.0, max_rest_height=0.0, base_observed_share=0.0)
     assert not found(max_continuation=1.0, base_observed_share=0.0)
     assert not found()
@@ -256,10 +255,7 @@ def test_step4_a_hole_that_takes_what_it_stood_on_is_no_removed_object(crop):
     # holds no floor either: in 0.24 of its footprint's cells a point at the piece's bottom. Taking
     # an object away shows what it stood on (real suite: true removed / added objects 0.49-1.00,
     # four of the false ones 0.10-0.33)
-    pts, col, ins, nyu = crop
-    box = pts[nyu == OTHERPROP]
-    centre = box[np.argmin(np.abs(box[:, 2] - 0.2))]
-    found = _ball_hole(pts, col, centre, 0.3)
+    found = _hole_in(crop, OTHERPROP, 0.2, 0.3)
     assert found(base_observed_share=0.0)
     assert not found(base_observed_share=0.4)
     assert not found()
