@@ -130,10 +130,11 @@ def prepare_case(case: Case, cache: Path, data_root: str | Path | None = None) -
     """The pair's folder (reference.ply, rescan.ply, poses.json, ground_truth/), made once."""
     if case.kind == "real":
         return prepare_real_case(case, cache, data_root)
-    from .synth import SynthConfig, make_pair, write_pair
+    from .synth import GENERATOR_VERSION, SynthConfig, make_pair, write_pair
     folder = cache / case.name
     stamp = folder / "case.json"
-    want = json.dumps({"seed": case.seed, "synth": case.synth, "views": BENCH_VIEWS}, sort_keys=True)
+    want = json.dumps({"seed": case.seed, "synth": case.synth, "views": BENCH_VIEWS,
+                       "generator": GENERATOR_VERSION}, sort_keys=True)
     if stamp.is_file() and stamp.read_text() == want:
         return folder
     cfg = SynthConfig(**{"num_views": BENCH_VIEWS, **case.synth})

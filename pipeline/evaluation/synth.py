@@ -811,6 +811,10 @@ def _misalignment(cfg: SynthConfig, rng) -> np.ndarray:
     return M
 
 
+GENERATOR_VERSION = 2   # bump whenever make_pair's output for a given seed and config changes:
+# the benchmark cache keys a pair by it (a pair an older generator cached is made again)
+
+
 def make_pair(seed: int, config: SynthConfig | None = None) -> SynthPair:
     """Build a synthetic pair; the same seed and config give the same pair.
 
