@@ -182,8 +182,8 @@ def test_three_revisits_history_tracks_cache_and_promote(pg_svc, tmp_path_factor
         # the reference's own work: stored by the first revisit, reused by the others
         caches = [c.get(f"/v1/jobs/{j}/result").json()["inputs"]["reference_cache"] for j in jobs]
         assert caches[0]["reused"] == [] and "depths" in caches[0]["stored"]
-        assert caches[1]["reused"] == caches[2]["reused"] == ["coverage", "depths", "scan", "supervoxels", "thinned",
-                                                              "up", "views"]
+        assert caches[1]["reused"] == caches[2]["reused"] == ["alignment", "coverage", "depths", "geometry", "scan",
+                                                              "supervoxels", "thinned", "tree", "up", "views"]
         # the webhook of a revisit: the job resource, with its scene
         hook_calls = [json.loads(x["body"]) for x in hook.calls]
         assert hook_calls and hook_calls[-1]["type"] == "job.succeeded"
