@@ -645,7 +645,7 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
     # the rescan's normals only where they are used (the overlap probe, its up and wall directions;
     # the ICP moves it onto the reference's normals): pca_normals below
     res = voxel_cloud(res_points, cfg.voxel, cfg.max_points, cfg.normal_radius, cfg.seed + 1, normals=False)
-    ref_xyz, res_xyz = np.asarray(ref.points), np.asarray(res.points)
+    ref_xyz, ref_normals, res_xyz = reference.points, reference.normals, np.asarray(res.points)
     rng = np.random.default_rng(cfg.seed)
 
     def subsample(n_all, n):
@@ -656,8 +656,8 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
     ref_coarse = _cloud(reference.coarse_points, reference.coarse_normals)
     ref_tree, res_tree = reference.tree, cKDTree(res_xyz)
     ref_axes = reference.axes
-    up_ref = up_reference or estimate_up(ref_xyz, np.asarray(ref.normals), axes=ref_axes)
-    ref_side = np.nonzero(np.abs(_mm(np.asarray(ref.normals), up_ref.vector)) < 0.5)[0]
+    up_ref = up_reference or estimate_up(ref_xyz, ref_normals, axes=ref_axes)
+    ref_side = np.nonzero(np.abs(_mm(ref_normals, up_ref.vector)) < 0.5)[0]
     ref_probe = ref_xyz[ref_side[subsample(len(ref_side), cfg.probe_points)]]
     res_pick = subsample(len(res_xyz), 2 * cfg.probe_points)
     res_probe = res_xyz[res_pick]
@@ -667,7 +667,6 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
         return max(overlap_share(ref_tree, res_tree, ref_probe[::step], res_probe[::step],
                                  res_probe_normals[::step], up_ref.vector, m, cfg.overlap_distance))
 
-    ref_normals = np.asarray(ref.normals)
     src_xyz = np.asarray(src.points)
 
     def fit_cost(m):    # the truncated point-to-plane cost of the ICP's rescan points (m^2)
@@ -712,7 +711,7 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
         up_res = estimate_up(res_probe, res_probe_normals)
         hyps = []
         for up_b in _up_candidates(up_res.vector, up_ref.vector):
-            hyps += structure_hypotheses(ref_xyz, np.asarray(ref.normals), res_xyz, res_probe_normals,
+            hyps += structure_hypotheses(ref_xyz, ref_normals, res_xyz, res_probe_normals,
                                          up_ref.vector, up_b, cfg)
         # ranked on a quarter of the probe points (a hypothesis' overlap is only compared with
         # the others' here; the screened poses are measured on all of them)

@@ -30,7 +30,7 @@ from .detection import detect_initial_changes, reference_coverage, render_depths
 from .errors import InputError
 from .features import get_descriptor
 from .io import frame_views, load_scan, load_transform, thin_points, transform_points
-from .objects import ChangedObject, ScanGeometry, estimate_normals, extract_objects, floor_height
+from .objects import ChangedObject, ScanGeometry, estimate_normals, extract_objects, floor_height, scan_geometry
 from .optimization import SideGraph, optimize
 from .registration import RigidTransform, dominant_transforms
 from .result import ChangeResult
@@ -317,9 +317,7 @@ class _Run:
             tree_ref, tree_res = self.trees()
             normals, floor_z = self._reference_product(
                 "geometry", lambda: (estimate_normals(self.ref.points), floor_height(self.ref.points)), framed=True)
-            self._cache["geometry"] = (ScanGeometry(tree_ref, normals, floor_z),
-                                       ScanGeometry(tree_res, estimate_normals(self.res.points),
-                                                    floor_height(self.res.points)))
+            self._cache["geometry"] = (ScanGeometry(tree_ref, normals, floor_z), scan_geometry(self.res.points, tree_res))
         return self._cache["geometry"]
 
     def initial(self):
