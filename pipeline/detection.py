@@ -12,24 +12,26 @@ the reference is nearer the point lies on the reference's surface (something sto
 that is gone or moved: the *reference side*), else on the rescan's (the *rescan side*).
 Both sides are kept, so removed objects and the old places of moved ones are found.
 
-Tolerance to misalignment and sampling: a changed pixel is snapped to the scan point it
-shows (the nearest point of the nearer scan), and that point is kept only when the other
-scan has no point within the tolerance of it. The tolerance is measured on the pair
+Tolerance to misalignment and sampling: a changed pixel is taken back to the scan point it
+shows, and that point is kept only when the other scan has no point within the tolerance of
+it. On a point cloud the splat records which point drew each pixel
+(:func:`pipeline.render.splat_depth_index`); on a mesh the pixel is back-projected and
+snapped to the nearest point of the scan (detections of all views merged on a
+``dedup_voxel`` grid first). The tolerance is measured on the pair
 (``surface_tolerance='auto'``: a multiple of the median point-to-scan distance, which holds
 the two samplings' spacing, the noise and the residual misalignment) and grows with the
 square of the viewing range (real depth errors do). Testing the back-projected pixel
 centre instead flags 12-20 % of an unchanged real room: on splatted point clouds it lies
 1.6-2.5 cm off the surface.
 
-The detections of all views are merged on a ``dedup_voxel`` grid; the kept scan points, and
-their neighbours within ``assign_radius`` that are as far from the other scan, are
-*initially changed*.
+The kept scan points, and their neighbours within ``assign_radius`` that are as far from
+the other scan, are *initially changed*.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -65,16 +67,30 @@ class InitialDetections:
     tolerance: float = 0.0
 
 
-def render_depths(scan: Scan, cameras: list[Camera], splat_radius: float,
-                  progress: Callable[[float], None] | None = None) -> list[np.ndarray]:
-    """Depth maps (H_i, W_i) float32 of ``scan`` from every camera (``inf`` = no hit)."""
+class Renders(NamedTuple):
+    """A scan rendered from every camera.
+
+    depths : per view, (H_i, W_i) float32 depth (m; ``inf`` = no hit).
+    shown : per view, (H_i, W_i) int32 index of the scan point each pixel shows (-1: none), or
+        ``None`` for a mesh (ray cast: its pixels are back-projected and snapped instead).
+    """
+
+    depths: list[np.ndarray]
+    shown: list[np.ndarray] | None
+
+
+def render_scan(scan: Scan, cameras: list[Camera], splat_radius: float,
+                progress: Callable[[float], None] | None = None) -> Renders:
+    """:class:`Renders` of ``scan`` from every camera."""
     renderer = DepthRenderer(scan, splat_radius)
-    out = []
+    depths, shown = [], []
     for i, cam in enumerate(cameras):
-        out.append(renderer.render(cam))
+        d, idx = renderer.render_indexed(cam)
+        depths.append(d)
+        shown.append(idx)
         if progress:
             progress((i + 1) / len(cameras))
-    return out
+    return Renders(depths, None if scan.kind == "mesh" else shown)
 
 
 def difference_threshold(diffs: np.ndarray, config: DetectionConfig) -> float:
@@ -118,25 +134,25 @@ def seen_mask(points: np.ndarray, depths: list[np.ndarray], cameras: list[Camera
 def detect_initial_changes(reference: Scan, rescan: Scan, cameras: list[Camera],
                            config: DetectionConfig | None = None,
                            progress: Callable[[float], None] | None = None,
-                           depths: tuple[list[np.ndarray], list[np.ndarray]] | None = None,
+                           renders: tuple[Renders, Renders] | None = None,
                            coverage: float | None = None,
                            trees: tuple[cKDTree, cKDTree] | None = None) -> InitialDetections:
     """Step 1 on two aligned scans seen from ``cameras`` (see module docstring).
 
-    ``depths`` may pass pre-rendered (reference, rescan) depth lists; else they are rendered.
+    ``renders`` may pass the pre-rendered (reference, rescan) :class:`Renders`; else they are
+    rendered.
     ``coverage`` may pass :func:`reference_coverage` of this reference, these cameras and its
     depths (it depends on the reference alone: a scene caches it); else it is computed.
     ``trees`` may pass the (reference, rescan) cKDTrees of the scans' points; else they are built.
     ``progress`` receives the fraction of this step done.
     """
     config = config or DetectionConfig()
-    if depths is None:
+    if renders is None:
         def sub(a, b):
             return (lambda f: progress(a + (b - a) * f)) if progress else None
-        d_s = render_depths(reference, cameras, config.splat_radius_factor * reference.spacing, sub(0.0, 0.4))
-        d_r = render_depths(rescan, cameras, config.splat_radius_factor * rescan.spacing, sub(0.4, 0.8))
-    else:
-        d_s, d_r = depths
+        renders = (render_scan(reference, cameras, config.splat_radius_factor * reference.spacing, sub(0.0, 0.4)),
+                   render_scan(rescan, cameras, config.splat_radius_factor * rescan.spacing, sub(0.4, 0.8)))
+    (d_s, shown_s), (d_r, shown_r) = renders
     # D_S - D_R per view: finite exactly where both renders hit a surface (inf - inf is nan,
     # inf - x is inf); the valid pixels' absolute differences are pooled
     with np.errstate(invalid="ignore"):
@@ -145,19 +161,28 @@ def detect_initial_changes(reference: Scan, rescan: Scan, cameras: list[Camera],
     pooled = np.concatenate([np.abs(d[v]) for d, v in zip(signed, valid)]) if signed else np.zeros(0)
     threshold = difference_threshold(pooled, config)
 
+    # per side, per view: the changed pixels where that side is nearer, as (point index, depth)
+    # pairs where the render says which point each pixel shows, else back-projected (x, y, z, depth)
     ref_det, res_det, changed_px = [], [], 0
-    for a, b, d, ok, cam in zip(d_s, d_r, signed, valid, cameras):
+    for i, (a, b, d, ok, cam) in enumerate(zip(d_s, d_r, signed, valid, cameras)):
         changed = ok & (np.abs(d) > threshold)
         changed_px += int(changed.sum())
-        for depth, nearer, out in ((a, changed & (d < 0), ref_det), (b, changed & (d > 0), res_det)):
-            if nearer.any():   # the back-projected pixel and its depth (for the range term)
+        for depth, shown, nearer, out in ((a, shown_s, changed & (d < 0), ref_det),
+                                          (b, shown_r, changed & (d > 0), res_det)):
+            if not nearer.any():
+                continue
+            if shown is not None:
+                out.append((shown[i][nearer], depth[nearer]))
+            else:
                 out.append(np.column_stack([backproject(depth, cam, nearer), depth[nearer]]))
     if progress:
         progress(0.9)
     ref_tree, res_tree = trees if trees is not None else (cKDTree(reference.points), cKDTree(rescan.points))
     tolerance = surface_gap_tolerance(reference.points, rescan.points, ref_tree, res_tree, config)
-    ref_changed = changed_scan_points(reference, ref_tree, res_tree, ref_det, tolerance, config)
-    res_changed = changed_scan_points(rescan, res_tree, ref_tree, res_det, tolerance, config)
+    ref_changed = changed_scan_points(reference, res_tree, shown_depth(reference, ref_tree, ref_det, config),
+                                      tolerance, config)
+    res_changed = changed_scan_points(rescan, ref_tree, shown_depth(rescan, res_tree, res_det, config),
+                                      tolerance, config)
     if coverage is None:
         coverage = reference_coverage(reference, d_s, cameras)
     if progress:
@@ -203,27 +228,43 @@ def surface_gap_tolerance(points_a: np.ndarray, points_b: np.ndarray, tree_a: cK
     return float(np.clip(config.tolerance_factor * np.median(gaps), config.tolerance_min, config.tolerance_max))
 
 
-def changed_scan_points(scan: Scan, own_tree: cKDTree, other_tree: cKDTree, detections: list[np.ndarray],
+def shown_depth(scan: Scan, own_tree: cKDTree, detections: list, config: DetectionConfig) -> np.ndarray:
+    """(N,) float: per scan point, the smallest depth (m) at which a changed pixel of this side
+    shows it (``inf``: none does).
+
+    ``detections``: per view, either a pair (K,) int point indices and (K,) depths (m), from a
+    render that records which point each pixel shows, or a (K, 4) array of back-projected
+    changed pixels (x, y, z in m, and the pixel's depth in m). A back-projected pixel centre lies
+    off the surface (1.6-2.5 cm on splatted real point clouds), so those are merged on a
+    ``dedup_voxel`` grid and snapped to the nearest scan point (within 2 spacings + 1 cm).
+    """
+    n = len(scan.points)
+    depth = np.full(n, np.inf)
+    pairs = [d for d in detections if isinstance(d, tuple)]
+    rows = [d for d in detections if not isinstance(d, tuple)]
+    if pairs:
+        idx = np.concatenate([p[0] for p in pairs])
+        np.minimum.at(depth, idx, np.concatenate([p[1] for p in pairs]).astype(np.float64))
+    if rows:
+        det = dedup(np.concatenate(rows), config.dedup_voxel)
+        snap, j = own_tree.query(det[:, :3], distance_upper_bound=2 * scan.spacing + 0.01, workers=-1)
+        ok = np.isfinite(snap)
+        np.minimum.at(depth, j[ok], det[ok, 3])
+    return depth
+
+
+def changed_scan_points(scan: Scan, other_tree: cKDTree, depth: np.ndarray,
                         tolerance: float, config: DetectionConfig) -> np.ndarray:
     """(N,) bool: the scan's points that step 1 finds changed.
 
-    ``detections``: per view, (K, 4) back-projected changed pixels of this side (x, y, z in m, and
-    the pixel's depth in m). A splatted pixel's centre lies off the surface (1.6-2.5 cm on real
-    point clouds), so each detection is snapped to the scan point it shows (the nearest one,
-    within 2 spacings + 1 cm); that point is changed when the other scan has no point within
-    ``tolerance + tolerance_per_range2 x depth^2`` of it (the smallest depth of the views that
-    flag it). Points within ``assign_radius`` (default 1.5 spacings) of a changed point that are
-    themselves that far from the other scan are changed too (a point no view shows directly).
-    Clusters of fewer than ``min_cluster_points`` kept points are dropped first (:func:`drop_specks`).
+    ``depth`` (N,): :func:`shown_depth` of this side. A point a changed pixel shows is changed
+    when the other scan has no point within ``tolerance + tolerance_per_range2 x depth^2`` of it
+    (the smallest depth of the views that flag it). Points within ``assign_radius`` (default 1.5
+    spacings) of a changed point that are themselves that far from the other scan are changed
+    too (a point no view shows directly). Clusters of fewer than ``min_cluster_points`` kept
+    points are dropped first (:func:`drop_specks`).
     """
     n = len(scan.points)
-    if not detections:
-        return np.zeros(n, dtype=bool)
-    det = dedup(np.concatenate(detections), config.dedup_voxel)
-    snap, j = own_tree.query(det[:, :3], distance_upper_bound=2 * scan.spacing + 0.01, workers=-1)
-    ok = np.isfinite(snap)
-    depth = np.full(n, np.inf)
-    np.minimum.at(depth, j[ok], det[ok, 3])
     shown = np.flatnonzero(np.isfinite(depth))
     allowed = np.full(n, np.inf)
     allowed[shown] = tolerance + config.tolerance_per_range2 * depth[shown] ** 2

@@ -1061,7 +1061,13 @@ def _pair_one_sided(cands: list, ref_points: np.ndarray, res_points: np.ndarray,
                     ref_colors: np.ndarray | None, res_colors: np.ndarray | None,
                     config: ObjectsConfig, max_pairs: int = 400, max_color_difference: float = MAX_COLOR_DIFFERENCE) -> list:
     """Merge a reference-only and a rescan-only candidate that one rigid motion relates
-    (similar size, similar mean colour when both scans have colour, and a rigid fit)."""
+    (similar size, similar mean colour when both scans have colour, and a rigid fit).
+
+    Where the two places overlap in plan view (a turn in place, a short move), the changed
+    points are the slabs the object left and took, which no motion carries onto each other:
+    with ``fit_on_scene`` the fit is then scored against both scans around them, as a
+    two-sided candidate's is (a real table turned 25 deg in place: fitness 0.59 on its slabs,
+    0.94 on the scene)."""
     removed = [i for i, (ia, ib) in enumerate(cands) if len(ia) and not len(ib)]
     added = [i for i, (ia, ib) in enumerate(cands) if len(ib) and not len(ia)]
     if not removed or not added or len(removed) * len(added) > max_pairs:
@@ -1078,7 +1084,14 @@ def _pair_one_sided(cands: list, ref_points: np.ndarray, res_points: np.ndarray,
                 continue
             if not colours_agree(ref_colors, cands[i][0], res_colors, cands[j][1], max_color_difference):
                 continue
-            m, fit = fit_rigid(a, b, yaw_candidates(a, b), config)
+            lo, hi = np.minimum(a.min(axis=0), b.min(axis=0)), np.maximum(a.max(axis=0), b.max(axis=0))
+            overlap = np.all(np.maximum(a.min(axis=0), b.min(axis=0))[:2] < np.minimum(a.max(axis=0), b.max(axis=0))[:2])
+            if config.fit_on_scene and overlap:
+                d = config.icp_distance
+                m, fit = fit_rigid(a, b, yaw_candidates(a, b), config, _crop(ref_points, lo - 3 * d, hi + 3 * d),
+                                   _crop(res_points, lo - 3 * d, hi + 3 * d))
+            else:
+                m, fit = fit_rigid(a, b, yaw_candidates(a, b), config)
             if m is not None and fit >= config.moved_fitness:
                 scored.append((fit, i, j))
     used, out_pairs = set(), []

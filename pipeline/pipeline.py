@@ -26,7 +26,7 @@ from scipy.spatial import cKDTree
 from .alignment import (Alignment, UpEstimate, align_scans, reference_cloud, rotation_onto, unit_spacing,
                         up_from_poses)
 from .config import PipelineConfig
-from .detection import detect_initial_changes, reference_coverage, render_depths
+from .detection import detect_initial_changes, reference_coverage, render_scan
 from .errors import InputError
 from .features import get_descriptor
 from .io import frame_views, load_scan, load_transform, thin_points, transform_points
@@ -323,24 +323,24 @@ class _Run:
     def initial(self):
         def render():
             det, ref, res, prog = self.cfg.detection, self.ref, self.res, self.prog
-            d_s = self._reference_product("depths", lambda: render_depths(
+            r_s = self._reference_product("depths", lambda: render_scan(
                 ref, self.cameras, det.splat_radius_factor * ref.spacing, lambda f: prog.report(0.5 * f)),
                 framed=True, when=self.pose_source == "generated")
-            if not any(np.isfinite(d).any() for d in d_s):
+            if not any(np.isfinite(d).any() for d in r_s.depths):
                 raise InputError(f"poses: none of the {len(self.cameras)} views sees the reference scan",
                                  "poses_see_nothing")
-            d_r = render_depths(res, self.cameras, det.splat_radius_factor * res.spacing,
-                                lambda f: prog.report(0.5 + 0.5 * f))
-            return d_s, d_r
+            r_r = render_scan(res, self.cameras, det.splat_radius_factor * res.spacing,
+                              lambda f: prog.report(0.5 + 0.5 * f))
+            return r_s, r_r
 
-        depths = self._once("render", render)
+        renders = self._once("render", render)
 
         def detect():
             coverage = self._reference_product(   # the share of the reference the views see
-                "coverage", lambda: reference_coverage(self.ref, depths[0], self.cameras), framed=True,
+                "coverage", lambda: reference_coverage(self.ref, renders[0].depths, self.cameras), framed=True,
                 when=self.pose_source == "generated")
             initial = detect_initial_changes(self.ref, self.res, self.cameras, self.cfg.detection,
-                                             self.prog.report, depths=depths, coverage=coverage, trees=self.trees())
+                                             self.prog.report, renders=renders, coverage=coverage, trees=self.trees())
             if initial.valid_pixels == 0:
                 raise InputError("poses: no view sees both scans (the scans do not overlap in any view)",
                                  "poses_see_nothing")

@@ -11,7 +11,8 @@ product         what                                           depends on (besid
 ``scan``        the loaded reference (:class:`~pipeline.scan.Scan`: points sampled, colours)  ``input``
 ``up``          the reference's up (the alignment stage's floor estimate)  ``input``, ``alignment``
 ``views``       the generated viewpoints and the working frame (no poses only)  ``input``, ``alignment``, ``views``
-``depths``      the reference's depth renders from those views  ... and ``detection``
+``depths``      the reference's renders from those views (depth  ... and ``detection``
+                and the point each pixel shows)
 ``supervoxels`` the reference's supervoxels in the working frame  ``input``, ``alignment``, ``supervoxels``
 ``coverage``    step 1's share of the reference the views see  as ``depths``
 ``thinned``     the reference thinned for the descriptors  ``input``, ``alignment``, ``descriptor``
@@ -60,7 +61,7 @@ import struct
 import tempfile
 from pathlib import Path
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 MAGIC = b"OCMREF2\n"
 _ALIGN = 64
 DEPENDS = {

@@ -5,12 +5,17 @@
   axis).
 - Point clouds: z-buffer splatting. Each point is a camera-facing disc of radius
   ``splat_radius`` (m), drawn as the pixels within ``splat_radius * f / z`` of its
-  projection; each pixel keeps the nearest depth (``np.minimum.at``).
+  projection; each pixel keeps the nearest depth (``np.minimum.at``) and, on request, which
+  point drew it (:func:`splat_depth_index`: the point a pixel shows, so step 1 needs no
+  search for it).
 
-Depth maps are (H, W) float32 in metres; ``inf`` where no surface is hit.
+Depth maps are (H, W) float32 in metres; ``inf`` where no surface is hit. Index maps are
+(H, W) int32 point indices; -1 where no point is drawn.
 """
 
 from __future__ import annotations
+
+import sys
 
 import numpy as np
 import open3d as o3d
@@ -44,6 +49,13 @@ class DepthRenderer:
         if self._scene is not None:
             return raycast_depth(self._scene, cam)
         return splat_depth(self.scan.points, cam, self.splat_radius)
+
+    def render_indexed(self, cam: Camera) -> tuple[np.ndarray, np.ndarray | None]:
+        """(depth, index): the depth as :meth:`render` and, for a point cloud, the (H, W) int32
+        index of the point each pixel shows (-1: none); ``None`` for a mesh."""
+        if self._scene is not None:
+            return raycast_depth(self._scene, cam), None
+        return splat_depth_index(self.scan.points, cam, self.splat_radius)
 
 
 def pixel_rays(cam: Camera) -> np.ndarray:
@@ -83,16 +95,39 @@ def splat_depth(points: np.ndarray, cam: Camera, radius: float) -> np.ndarray:
     needs clipping (a point is kept when its projection lies within ``MAX_SPLAT_PX`` of the
     image); the margin is cut off at the end. Points are grouped by their disc radius in pixels
     and each group is drawn with one ``np.minimum.at``."""
+    return _splat(points, cam, radius, False)[0]
+
+
+def splat_depth_index(points: np.ndarray, cam: Camera, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """(depth, index): the z-buffer of :func:`splat_depth` (the very same depths) and the (H, W)
+    int32 index into ``points`` of the point whose disc each pixel shows (-1 where none; of
+    equally near discs the lowest index). The z-buffer holds each disc's float32 depth bits
+    (for positive floats ordered as the values) above its point index in one uint64, so one
+    ``np.minimum.at`` keeps both the nearest depth and its point."""
+    return _splat(points, cam, radius, True)
+
+
+# an empty pixel: infinite depth above index 0xFFFFFFFF (read as int32: -1), beyond every drawn disc
+_EMPTY = (np.uint64(np.array(np.inf, dtype=np.float32).view(np.uint32)) << np.uint64(32)) | np.uint64(0xFFFFFFFF)
+
+
+def _splat(points: np.ndarray, cam: Camera, radius: float, index: bool) -> tuple[np.ndarray, np.ndarray | None]:
     h, w = cam.height, cam.width
     pad = 2 * MAX_SPLAT_PX + 1
     stride = w + 2 * pad
-    buf = np.full((h + 2 * pad) * stride, np.inf, dtype=np.float32)
     u, v, z = project(points, cam)
     ok = (z > 1e-3) & (u > -MAX_SPLAT_PX) & (u < w + MAX_SPLAT_PX) & (v > -MAX_SPLAT_PX) & (v < h + MAX_SPLAT_PX)
-    u, v, z = u[ok], v[ok], z[ok]
+    keep = np.flatnonzero(ok)
+    u, v, z = u[keep], v[keep], z[keep]
     centre = (np.rint(v).astype(np.int64) + pad) * stride + (np.rint(u).astype(np.int64) + pad)
     rad = np.clip(np.rint(radius * cam.fx / z - 0.5), 0, MAX_SPLAT_PX).astype(np.int64)
     zf = z.astype(np.float32)
+    if index:
+        buf = np.full((h + 2 * pad) * stride, _EMPTY, dtype=np.uint64)
+        val = (zf.view(np.uint32).astype(np.uint64) << np.uint64(32)) | keep.astype(np.uint64)
+    else:
+        buf = np.full((h + 2 * pad) * stride, np.inf, dtype=np.float32)
+        val = zf
     order = np.argsort(rad, kind="stable")
     start = 0
     for r, count in enumerate(np.bincount(rad, minlength=MAX_SPLAT_PX + 1)):
@@ -101,5 +136,11 @@ def splat_depth(points: np.ndarray, cam: Camera, radius: float) -> np.ndarray:
         sel = order[start:start + count]
         start += count
         off = _disc_offsets(r, stride)
-        np.minimum.at(buf, (centre[sel, None] + off[None]).ravel(), np.repeat(zf[sel], len(off)))
-    return np.ascontiguousarray(buf.reshape(h + 2 * pad, stride)[pad:pad + h, pad:pad + w])
+        np.minimum.at(buf, (centre[sel, None] + off[None]).ravel(), np.repeat(val[sel], len(off)))
+    buf = buf.reshape(h + 2 * pad, stride)[pad:pad + h, pad:pad + w]
+    if not index:
+        return np.ascontiguousarray(buf), None
+    words = np.ascontiguousarray(buf).view(np.uint32).reshape(h, w, 2)   # each pixel's two halves
+    low, high = (0, 1) if sys.byteorder == "little" else (1, 0)
+    return (np.ascontiguousarray(words[..., high]).view(np.float32),
+            np.ascontiguousarray(words[..., low]).view(np.int32))

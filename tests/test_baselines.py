@@ -197,7 +197,7 @@ def test_c2c_runs_without_rendering(monkeypatch):
 
     def no_render(*args, **kwargs):
         raise AssertionError("c2c rendered")
-    monkeypatch.setattr(pp, "render_depths", no_render)
+    monkeypatch.setattr(pp, "render_scan", no_render)
     chair = ((0.5, 0.5, 0.0), (0.9, 0.9, 0.8))
     out = pp.run_methods(_room(chair, seed=1), _room(seed=2), ["c2c"], config={"alignment": {"mode": "off"}})
     r = out["c2c"]

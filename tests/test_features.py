@@ -56,9 +56,11 @@ def test_fpfh_answers():
     full = d.describe(pts, None, None)
     where = np.zeros(len(pts), bool)
     where[::7] = True
-    np.testing.assert_array_equal(d.describe(pts, None, None, where=where), full)   # where changes nothing
+    part = d.describe(pts, None, None, where=where)
+    np.testing.assert_array_equal(part[where], full[where])   # the rows of where: as computed whole
+    assert not part[~where].any() and full[~where].any()      # the others are not computed
     desc, structure = d.describe_with_structure(pts, None, None, where=where)
-    np.testing.assert_array_equal(desc, full)
+    np.testing.assert_array_equal(desc, part)
     assert structure is None                          # FPFH does not tell the floor from the box
-    assert d.points_run(pts, where) == len(pts)       # every row is computed
+    assert d.points_run(pts, where) == where.sum() and d.points_run(pts) == len(pts)
     assert full.shape == (len(pts), 33) and full.dtype == np.float32

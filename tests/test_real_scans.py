@@ -428,7 +428,10 @@ def test_step4_a_turned_real_table_leaves_its_neighbours(crop):
     # a real table turned 25 deg in place among real furniture. The whole method: step 3's
     # supervoxels and the growth take strips of its neighbours and the wall along; without
     # trim_moved 157 such points here, with it 45 (points the table's motion carries 1.4 cm
-    # from the rescan at the median, its neighbours' 3.5 cm)
+    # from the rescan at the median, its neighbours' 3.5 cm). It is found moved at all because
+    # the slab it left and the slab it took (one-sided candidates: step 1 flags too little of
+    # them for one candidate) are paired by a fit scored on both scans around them: on the slabs
+    # alone the turn's fitness is 0.59, and the table came out removed + added
     from pipeline import detect_changes
     pts, col, ins, nyu = crop
     inst = np.bincount(ins[nyu == TABLE]).argmax()

@@ -11,7 +11,7 @@ import pytest
 from pipeline.config import InputConfig, ViewsConfig
 from pipeline.detection import seen_mask
 from pipeline.io import scan_from_arrays
-from pipeline.render import DepthRenderer, pixel_rays, splat_depth
+from pipeline.render import DepthRenderer, pixel_rays, splat_depth, splat_depth_index
 from pipeline.evaluation.synth import SynthConfig, make_pair
 from pipeline.views import Camera, backproject, generate_views, look_at, parse_poses, project
 
@@ -102,6 +102,24 @@ def test_splat_keeps_the_nearest_point_and_ignores_points_behind_the_camera():
     assert np.isfinite(depth).sum() == 1
     behind = splat_depth(np.array([[0.0, 0.0, -2.0]]), cam, 0.01)
     assert np.isinf(behind).all()
+
+
+def test_indexed_splat_says_which_point_each_pixel_shows():
+    cam = _cam()
+    pts = np.array([[0.0, 0.0, 3.0], [0.0, 0.0, 2.0], [0.0, 0.0, 4.0], [0.0, 0.0, -2.0], [0.5, 0.0, 2.5]])
+    depth, index = splat_depth_index(pts, cam, radius=0.01)
+    np.testing.assert_array_equal(depth, splat_depth(pts, cam, radius=0.01))   # the very same depths
+    assert index[24, 32] == 1 and index.dtype == np.int32                   # the nearest of the three
+    assert index[24, 32 + 8] == 4                                            # 0.5 m right at 2.5 m: 8 px
+    assert ((index >= 0) == np.isfinite(depth)).all() and (index[np.isinf(depth)] == -1).all()
+    # a face of a box seen from an angle: every drawn pixel shows a point at exactly its depth
+    box = _box_surface_points((1.0, 1.0, 1.0), (0.2, -0.1, 2.5), step=0.01)
+    cam2 = _cam(look_at(np.array([1.2, -1.5, 0.4]), np.array([0.2, -0.1, 2.5])))
+    depth, index = splat_depth_index(box, cam2, radius=0.0075)
+    drawn = index >= 0
+    assert drawn.sum() > 300
+    _, _, z = project(box[index[drawn]], cam2)
+    np.testing.assert_array_equal(z.astype(np.float32), depth[drawn])
 
 
 def test_backproject_then_project_round_trip(box_mesh_scan):

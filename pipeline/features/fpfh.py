@@ -44,15 +44,22 @@ class FPFHDescriptor:
     def describe(self, points: np.ndarray, colors: np.ndarray | None = None,
                  normals: np.ndarray | None = None, where: np.ndarray | None = None) -> np.ndarray:
         """(N, 3) points -> (N, 33) float32 histograms, L2-normalised (zero rows stay zero).
-        Every row is computed (``where`` is accepted and changes nothing)."""
+        With ``where`` (N,) bool only those rows are computed (Open3D's ``indices``: the same
+        values as computing every row, to the last bit); the others are zero."""
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
         if normals is not None:
             pcd.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
         else:
             pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=self.normal_radius, max_nn=30))
-        feat = o3d.pipelines.registration.compute_fpfh_feature(
-            pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=self.radius, max_nn=100))
-        f = np.asarray(feat.data, dtype=np.float32).T.copy()
+        search = o3d.geometry.KDTreeSearchParamHybrid(radius=self.radius, max_nn=100)
+        if where is None:
+            f = np.asarray(o3d.pipelines.registration.compute_fpfh_feature(pcd, search).data, dtype=np.float32).T.copy()
+        else:
+            rows = np.flatnonzero(where)
+            f = np.zeros((len(points), 33), dtype=np.float32)
+            if len(rows):
+                feat = o3d.pipelines.registration.compute_fpfh_feature(pcd, search, rows)
+                f[rows] = np.asarray(feat.data, dtype=np.float32).T
         norm = np.linalg.norm(f, axis=1, keepdims=True)
         np.divide(f, norm, out=f, where=norm > 0)
         return f
@@ -64,5 +71,5 @@ class FPFHDescriptor:
         return self.describe(points, colors, normals, where), None
 
     def points_run(self, points: np.ndarray, where: np.ndarray | None = None) -> int:
-        """Every point: :meth:`describe` computes each row."""
-        return len(points)
+        """The rows :meth:`describe` computes: those of ``where`` (every point without it)."""
+        return len(points) if where is None else int(np.count_nonzero(where))
