@@ -311,6 +311,12 @@ class ObjectsConfig(_Strict):
         1.6, ge=1, description="With grow_hull_margin: the hull applies when growing within the box enlarges the "
         "move by less than this factor (real turned-scene0006_02: 1.28; the two slabs of a synthetic small move "
         "grow to 2.0 times their points, and keep the box).")
+    grow_link: float = Field(
+        0.05, ge=0, description="With grow_moved: what growth adds must join the object's own points through "
+        "points of the scan in the object's box (not the floor) no farther apart than this (m; at least twice "
+        "their median spacing): a table top over a chair turned in place is carried onto itself by the turn, "
+        "but does not touch the chair (real suite: precision 0.960 -> 0.967, mean IoU 0.898 -> 0.902). 0 = no "
+        "such check. Ours.")
     grow_min_overlap: float = Field(
         0.0, ge=0, le=1, description="With grow_moved: only a move whose two places overlap grows (the plan-view "
         "boxes of its extent where it stood and where it stands share at least this part of the smaller one); "

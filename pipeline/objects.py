@@ -915,22 +915,48 @@ def _grow_moved(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, ref_points: np.nd
         if inter < config.grow_min_overlap * max(area, 1e-12):
             return np.sort(ia), np.sort(ib)
     sides = _box_growth(ia, ib, m, inv, ref_points, res_points, tree_ref, tree_res, config, support)
-    if config.grow_hull_margin > 0 and (sum(len(np.union1d(own, add)) for own, add, _ in sides)
+    if config.grow_hull_margin > 0 and (sum(len(np.union1d(own, add)) for own, add, _, _ in sides)
                                         < config.grow_hull_gain * (len(ia) + len(ib))):
         # the changed points were most of the object already (a turn in place, not the two slabs of
         # a small move, which the box grows to several times their size): what the box adds is
         # mostly what stands beside the object, and growth keeps to the convex hull of its points
-        sides = [(own, add[_in_hull(body, pts[add], config.grow_hull_margin)], body)
-                 for (own, add, body), pts in zip(sides, (ref_points, res_points))]
+        sides = [(own, add[_in_hull(body, pts[add], config.grow_hull_margin)], body, box)
+                 for (own, add, body, box), pts in zip(sides, (ref_points, res_points))]
+    if config.grow_link > 0:   # what growth adds must join the object, not merely lie in its box
+        sides = [(own, add[_joined(pts[own], pts[add], pts[box], max(config.grow_link, 2 * _spacing(pts[box])))],
+                  body, box)
+                 for (own, add, body, box), pts in zip(sides, (ref_points, res_points))]
     return np.union1d(sides[0][0], sides[0][1]), np.union1d(sides[1][0], sides[1][1])
+
+
+def _spacing(points: np.ndarray) -> float:
+    """Median distance (m) from a point of ``points`` (N, 3) to its nearest other point (0 if N < 2)."""
+    if len(points) < 2:
+        return 0.0
+    return float(np.median(cKDTree(points).query(points, k=2)[0][:, 1]))
+
+
+def _joined(own: np.ndarray, add: np.ndarray, via: np.ndarray, link: float) -> np.ndarray:
+    """(A,) bool: the points ``add`` (A, 3) that a chain of points, each within ``link`` (m) of the
+    next, joins to a point of ``own`` (O, 3); the chain may pass through ``add`` and ``via`` (V, 3)
+    (the points of the object's box that are not floor: the parts of it that its motion does not
+    carry onto the other scan join what it does to its changed points)."""
+    if not len(add) or not len(own):
+        return np.zeros(len(add), dtype=bool)
+    pts = np.concatenate([own, add, via])
+    pairs = cKDTree(pts).query_pairs(link, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(pts), len(pts)))
+    _, label = connected_components(graph, directed=False)
+    return np.isin(label[len(own):len(own) + len(add)], label[:len(own)])
 
 
 def _box_growth(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, inv: np.ndarray, ref_points: np.ndarray,
                 res_points: np.ndarray, tree_ref: cKDTree, tree_res: cKDTree, config: ObjectsConfig,
-                support: tuple[np.ndarray, np.ndarray] | None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+                support: tuple[np.ndarray, np.ndarray] | None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """:func:`_grow_moved`'s growth within the box of the object's extent (``inv`` = m^-1): per side
     (reference, rescan), (its indices, the indices the box adds, the object's points in that
-    side's frame (its own side and the other side carried over), (K, 3))."""
+    side's frame (its own side and the other side carried over), (K, 3), and the indices of every
+    point in the box but the floor)."""
     d, margin = config.icp_distance, 0.01
     out = []
     floors = support if support is not None else (np.zeros(len(ref_points), bool), np.zeros(len(res_points), bool))
@@ -938,7 +964,7 @@ def _box_growth(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, inv: np.ndarray, 
             (ia, ib, ref_points, res_points, m, inv, tree_ref, tree_res, floors[0]),
             (ib, ia, res_points, ref_points, inv, m, tree_res, tree_ref, floors[1])):
         if not len(own) or not len(other):
-            out.append((own, own[:0], pts[own]))
+            out.append((own, own[:0], pts[own], own[:0]))
             continue
         both = np.concatenate([pts[own], transform_points(back, opts[other])])
         # the box is aligned with the footprint's principal axes and starts 2 cm above the
@@ -956,7 +982,7 @@ def _box_growth(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, inv: np.ndarray, 
         inside = near[np.all(np.abs(pts[near] @ frame.T - centre_l) <= half, axis=1)]
         inside = inside[~floor[inside]]
         ok = tree_other.query(transform_points(t, pts[inside]), distance_upper_bound=d)[0] < np.inf
-        out.append((own, inside[ok], both))
+        out.append((own, inside[ok], both, inside))
     return out
 
 

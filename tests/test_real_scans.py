@@ -401,6 +401,25 @@ def _turned(points: np.ndarray, yaw_deg: float, tilt_deg: float = 0.0, shift=(0.
     return m
 
 
+def _turned_capture(pts, col, ins, obj, deg):
+    """(rescan points, colours, instance ids): the crop with the points ``obj`` (bool) turned by
+    ``deg`` about the vertical through their centroid, captured anew (resampled, noisy, misaligned)."""
+    after = np.concatenate([pts[~obj], transform_points(_turned(pts[obj], deg), pts[obj])])
+    after_col = np.concatenate([col[~obj], col[obj]])
+    after_ins = np.concatenate([ins[~obj], ins[obj]])
+    idx, info = simulate_rescan(after, after_col, np.zeros((0, 3)), np.random.default_rng(0), CLEAN)
+    return transform_points(info["misalignment"], info["points"]), after_col[idx], after_ins[idx]
+
+
+def _moved_one(pts, col, res, res_col, **config):
+    """The one moved object ``detect_changes`` reports (asserting there is exactly one)."""
+    from pipeline import detect_changes
+    out = detect_changes(_scan(pts, col), _scan(res, res_col), config={"objects": config})
+    found = [o for o in out.objects if o.change == "moved"]
+    assert len(found) == 1, [o.change for o in out.objects]
+    return found[0]
+
+
 def test_step4_a_tilted_fit_is_no_furniture_motion(crop):
     # furniture turns about the vertical and stays on the floor; step 4's fit may not make an
     # object "moved" by a motion that tilts it (real suite: an added chair was paired with a strip
@@ -432,26 +451,19 @@ def test_step4_a_turned_real_table_leaves_its_neighbours(crop):
     # the slab it left and the slab it took (one-sided candidates: step 1 flags too little of
     # them for one candidate) are paired by a fit scored on both scans around them: on the slabs
     # alone the turn's fitness is 0.59, and the table came out removed + added
-    from pipeline import detect_changes
     pts, col, ins, nyu = crop
     inst = np.bincount(ins[nyu == TABLE]).argmax()
-    obj = ins == inst
-    after = np.concatenate([pts[~obj], transform_points(_turned(pts[obj], 25.0), pts[obj])])
-    after_col = np.concatenate([col[~obj], col[obj]])
-    after_ins = np.concatenate([ins[~obj], ins[obj]])
-    idx, info = simulate_rescan(after, after_col, np.zeros((0, 3)), np.random.default_rng(0), CLEAN)
-    res, res_col, res_ins = transform_points(info["misalignment"], info["points"]), after_col[idx], after_ins[idx]
+    res, res_col, res_ins = _turned_capture(pts, col, ins, ins == inst, 25.0)
 
     def moved(**config):
-        out = detect_changes(_scan(pts, col), _scan(res, res_col), config={"objects": config})
-        found = [o for o in out.objects if o.change == "moved"]
-        assert len(found) == 1, [o.change for o in out.objects]
-        o = found[0]
+        o = _moved_one(pts, col, res, res_col, **config)
         others = int((ins[o.reference.index] != inst).sum() + (res_ins[o.rescan.index] != inst).sum())
         own = int((ins[o.reference.index] == inst).sum() + (res_ins[o.rescan.index] == inst).sum())
         return others, own
-    others_without, own_without = moved(trim_moved=0.0)
-    others, own = moved()
+    # trim_moved alone (grow_link, which also keeps growth off the neighbours, is off in both:
+    # with it 95 such points without the trim, 20 with it)
+    others_without, own_without = moved(trim_moved=0.0, grow_link=0.0)
+    others, own = moved(grow_link=0.0)
     assert others_without > 100
     assert others < 0.4 * others_without
     assert own >= 0.9 * own_without          # the table itself stays
@@ -555,9 +567,34 @@ def test_step4_a_chair_turned_in_place_does_not_grow_into_the_table_it_touches()
     ia, ib = np.flatnonzero(chair), np.flatnonzero(res_chair)   # step 1 flags most of a turned chair
     sup = (_floor_support(pts), _floor_support(res))
     args = (turn, pts, res, cKDTree(pts), cKDTree(res))
-    box_a, box_b = _grow_moved(ia, ib, *args, ObjectsConfig(grow_hull_margin=0.0), sup)
-    hull_a, hull_b = _grow_moved(ia, ib, *args, ObjectsConfig(), sup)
+    # the hull alone (grow_link, which keeps growth to what joins the chair, off in both)
+    box_a, box_b = _grow_moved(ia, ib, *args, ObjectsConfig(grow_hull_margin=0.0, grow_link=0.0), sup)
+    hull_a, hull_b = _grow_moved(ia, ib, *args, ObjectsConfig(grow_link=0.0), sup)
     extra = lambda ga, gb: (~chair[ga]).sum() + (~res_chair[gb]).sum()   # noqa: E731
     assert extra(box_a, box_b) > 300                         # the box takes the table top in
     assert extra(hull_a, hull_b) < 0.5 * extra(box_a, box_b)
     assert res_chair[hull_b].sum() == res_chair.sum()   # the chair itself stays whole
+
+
+def test_step4_growth_of_a_chair_turned_under_a_table_keeps_to_the_chair():
+    # a real chair (scene0006_02) turned 30 deg in place under a real table: the chair's box holds
+    # the table top, and a turn about the vertical carries a level top onto itself, so growth took
+    # it in (real suite, turned-scene0006_02: precision 0.70; a 30 deg turn grows the chair's
+    # changed points by more than grow_hull_gain, so the hull of the test above does not apply).
+    # What growth adds must join the chair's own points through the points of its box (no floor)
+    # no farther apart than grow_link (5 cm)
+    pts, col, ins, nyu = _room("scene0006_02", (-1.1, 0.2), 1.5)
+    chair, table = ins == 7, 11
+    assert nyu[chair][0] == 5 and nyu[ins == table][0] == TABLE     # ScanNet's chair 7 and table 11
+    res, res_col, res_ins = _turned_capture(pts, col, ins, chair, 30.0)
+
+    def moved(**config):
+        o = _moved_one(pts, col, res, res_col, **config)
+        ri, si = o.reference.index, o.rescan.index
+        return (int((ins[ri] == table).sum() + (res_ins[si] == table).sum()),
+                int((ins[ri] == 7).sum() + (res_ins[si] == 7).sum()))
+    table_without, own_without = moved(grow_link=0.0)
+    table_with, own = moved()
+    assert table_without > 40                  # without the check: the table top grows into the chair
+    assert table_with < 0.2 * table_without
+    assert own >= 0.9 * own_without            # the chair itself stays
