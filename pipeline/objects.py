@@ -395,12 +395,7 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
         change, matrix, score = "changed", None, 0.0
         if len(ia) and len(ib):
             cands_t = list(transforms) + yaw_candidates(a, b)
-            if config.fit_on_scene:   # both scans around the object, changed or not
-                lo = np.minimum(a.min(axis=0), b.min(axis=0)) - 3 * d
-                hi = np.maximum(a.max(axis=0), b.max(axis=0)) + 3 * d
-                m, fit = fit_rigid(a, b, cands_t, config, _crop(ref_points, lo, hi), _crop(res_points, lo, hi))
-            else:
-                m, fit = fit_rigid(a, b, cands_t, config)
+            m, fit = _fit_pair(a, b, cands_t, config, ref_points, res_points, config.fit_on_scene)
             motion = float(np.linalg.norm(transform_points(m, a) - a, axis=1).max()) if m is not None else 0.0
             if m is not None and fit >= config.moved_fitness and motion >= config.min_motion:
                 change, matrix, score = "moved", m, fit
@@ -872,6 +867,18 @@ def _same_motion(first: list, other: list, ref_points: np.ndarray, res_points: n
     return bool(gap.max() <= 2 * config.icp_distance)
 
 
+def _fit_pair(a: np.ndarray, b: np.ndarray, candidates: list[np.ndarray], config: ObjectsConfig,
+              ref_points: np.ndarray, res_points: np.ndarray, on_scene: bool) -> tuple[np.ndarray | None, float]:
+    """:func:`fit_rigid` of ``a`` (reference side) onto ``b`` (rescan side); with ``on_scene``
+    fitted and scored against both scans within 3 ``icp_distance`` of their joint bounding box."""
+    if not on_scene:
+        return fit_rigid(a, b, candidates, config)
+    d = config.icp_distance
+    lo = np.minimum(a.min(axis=0), b.min(axis=0)) - 3 * d
+    hi = np.maximum(a.max(axis=0), b.max(axis=0)) + 3 * d
+    return fit_rigid(a, b, candidates, config, _crop(ref_points, lo, hi), _crop(res_points, lo, hi))
+
+
 def _crop(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, limit: int = 4 * ICP_POINTS) -> np.ndarray:
     """The points inside the box [lo, hi], at most ``limit`` of them (a seeded subsample)."""
     inside = points[np.all((points >= lo) & (points <= hi), axis=1)]
@@ -1110,14 +1117,9 @@ def _pair_one_sided(cands: list, ref_points: np.ndarray, res_points: np.ndarray,
                 continue
             if not colours_agree(ref_colors, cands[i][0], res_colors, cands[j][1], max_color_difference):
                 continue
-            lo, hi = np.minimum(a.min(axis=0), b.min(axis=0)), np.maximum(a.max(axis=0), b.max(axis=0))
             overlap = np.all(np.maximum(a.min(axis=0), b.min(axis=0))[:2] < np.minimum(a.max(axis=0), b.max(axis=0))[:2])
-            if config.fit_on_scene and overlap:
-                d = config.icp_distance
-                m, fit = fit_rigid(a, b, yaw_candidates(a, b), config, _crop(ref_points, lo - 3 * d, hi + 3 * d),
-                                   _crop(res_points, lo - 3 * d, hi + 3 * d))
-            else:
-                m, fit = fit_rigid(a, b, yaw_candidates(a, b), config)
+            m, fit = _fit_pair(a, b, yaw_candidates(a, b), config, ref_points, res_points,
+                               config.fit_on_scene and overlap)
             if m is not None and fit >= config.moved_fitness:
                 scored.append((fit, i, j))
     used, out_pairs = set(), []
