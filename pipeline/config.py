@@ -359,6 +359,16 @@ class ObjectsConfig(_Strict):
         "the object's lowest point (the floor or the desk top, in view once it is gone or before it came); a gap "
         "in the other scan's coverage takes that surface with it (real suite, the one-sided objects the other "
         "checks let through: true ones 0.49-1.00, four false ones 0.10-0.33). 0 turns the check off. Ours.")
+    min_revealed_cells: int = Field(
+        2, ge=0, description="A removed object is kept only when the rescan shows something it hid: in at least "
+        "this many of its footprint's 10 cm cells (all of them when it has fewer) a point near its base (10 cm "
+        "below to 5 cm above its lowest point) that the reference does not hold within absent_distance (the floor "
+        "or desk top it stood on, out of a capture's view under it). A hole in the rescan's coverage reveals "
+        "nothing: what the rescan holds there the reference held too (real suite, the removed objects the other "
+        "checks let through: true ones 4-124 cells, the five false ones, all hole pieces, 0). An object under "
+        "which the reference holds its base already (in 95 % of the cells: a complete model, or points sampled "
+        "from one, as in the synthetic suite) hid nothing and is not held to it; nor are added objects, whose "
+        "rescan need not hide what the reference saw under them. 0 turns the check off. Ours.")
     max_support_share: float = Field(
         0.3, gt=0, le=1, description="A removed (added) object more than this share of which is support (the "
         "lowest surface, within 5 cm, of its 0.5 m cell: the floor) is dropped: floor revealed where something "

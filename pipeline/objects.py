@@ -440,7 +440,7 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
                 if sides[side] is None:
                     sides[side] = _SideContext(*((ref_points, ref_colors, tree_ref) if side == 0
                                                  else (res_points, res_colors, tree_res)), normals[side], low[side],
-                                                 floor_z[side])
+                                                 floor_z[side], removal=side == 0)
                 if not sides[side].whole_change(ia if side == 0 else ib, (tree_res, tree_ref)[side], config):
                     rejected.append((side, ia if side == 0 else ib))
                     continue
@@ -576,6 +576,7 @@ def estimate_normals(points: np.ndarray) -> np.ndarray:
 BASE_CELL = 0.1    # m: the footprint grid of :meth:`_SideContext.base_observed`
 BASE_BELOW = 0.1   # m: the band around an object's lowest point in which the other scan shows its base
 BASE_ABOVE = 0.05
+REVEAL_SEEN = 0.95  # share of a removed object's footprint cells under which the reference holds its base: it hid nothing
 
 CONTINUATION_COLOUR = 0.1   # largest colour difference (per channel, [0, 1]) across a continuing surface
 
@@ -583,11 +584,13 @@ CONTINUATION_COLOUR = 0.1   # largest colour difference (per channel, [0, 1]) ac
 class _SideContext:
     """One scan for :meth:`whole_change`: points (N, 3) m, colors (N, 3) in [0, 1] or None, tree
     its cKDTree, normals (N, 3) (:func:`estimate_normals`), support (N,) bool: near the floor
-    (:func:`support_mask`), floor_z (N,) m: :func:`floor_height` of ``points`` if already known."""
+    (:func:`support_mask`), floor_z (N,) m: :func:`floor_height` of ``points`` if already known;
+    removal: this is the reference (its one-sided objects are removed ones, :meth:`reveals`)."""
 
     def __init__(self, points: np.ndarray, colors: np.ndarray | None, tree: cKDTree, normals: np.ndarray,
-                 support: np.ndarray, floor_z: np.ndarray | None = None):
+                 support: np.ndarray, floor_z: np.ndarray | None = None, removal: bool = False):
         self.points, self.colors, self.tree, self.normals, self.support = points, colors, tree, normals, support
+        self.removal = removal
         self.present: np.ndarray | None = None   # points the other scan holds too, made when first needed
         self.floor_z = floor_z   # (N,) the floor under each point (:func:`floor_height`); None: made when needed
         self.support_index: np.ndarray | None = None   # np.flatnonzero(support), made when first needed
@@ -600,8 +603,9 @@ class _SideContext:
         is mostly support (``max_support_share``), when the floor around it is missing from the other
         scan too (``floor_observed_share``), when it is a piece cut out of a surface that goes on
         unchanged (``max_continuation``), when it stands on nothing (``max_rest_height``,
-        :meth:`rests`), or when the other scan does not show what it stood on (``base_observed_share``,
-        :meth:`base_observed`). other_tree: the other scan's cKDTree."""
+        :meth:`rests`), when the other scan does not show what it stood on (``base_observed_share``,
+        :meth:`base_observed`), or, for a removed object, when the rescan shows nothing that it hid
+        (``min_revealed_cells``, :meth:`reveals`). other_tree: the other scan's cKDTree."""
         if config.observed_share > 0 and observed_share(self.points, self.tree, other_tree, index, config) < config.observed_share:
             return False   # the other scan does not cover the place: unobserved, not gone / new
         if self.support[index].mean() > config.max_support_share:
@@ -614,25 +618,63 @@ class _SideContext:
             return False   # it stands on nothing: a piece a hole cut out of something higher up
         if config.base_observed_share > 0 and self.base_observed(index, other_tree) < config.base_observed_share:
             return False   # the surface it stood on is missing from the other scan too: a gap in coverage
+        if self.removal and config.min_revealed_cells > 0 and not self.reveals(index, other_tree, config):
+            return False   # the rescan holds only what the reference held: less of the place, not a thing gone
         return True
+
+    def _footprint(self, index: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+        """(lowest z, unique footprint cell keys, grid origin, grid span) of ``points[index]``
+        on the ``BASE_CELL`` xy grid."""
+        pts = self.points[index]
+        key = np.floor(pts[:, :2] / BASE_CELL).astype(np.int64)
+        lo = key.min(axis=0)
+        key -= lo
+        span = key.max(axis=0) + 1
+        return float(pts[:, 2].min()), np.unique(key[:, 0] * span[1] + key[:, 1]), lo, span
+
+    def _base_band(self, other_tree: cKDTree, bottom: float, lo: np.ndarray, span: np.ndarray):
+        """(indices into the other scan, their footprint cell keys): the other scan's points from
+        ``BASE_BELOW`` below to ``BASE_ABOVE`` above ``bottom`` inside the grid [lo, lo + span)."""
+        other = other_tree.data
+        band = np.flatnonzero((other[:, 2] >= bottom - BASE_BELOW) & (other[:, 2] <= bottom + BASE_ABOVE))
+        okey = np.floor(other[band, :2] / BASE_CELL).astype(np.int64) - lo
+        inside = np.all((okey >= 0) & (okey < span), axis=1)
+        return band[inside], okey[inside, 0] * span[1] + okey[inside, 1]
+
+    def reveals(self, index: np.ndarray, other_tree: cKDTree, config: ObjectsConfig) -> bool:
+        """Does the rescan show something the removed object ``points[index]`` hid? In at least
+        ``min_revealed_cells`` of its footprint's ``BASE_CELL`` xy cells (z up; all of them when it
+        has fewer) the rescan holds a point near its base (``BASE_BELOW`` below to ``BASE_ABOVE``
+        above its lowest point) that the reference does not (none within ``absent_distance``): the
+        floor or desk top under it, in view once it is gone. Where the rescan merely lacks the place
+        (a hole in its coverage), what it holds there the reference held too. An object under which
+        the reference holds that surface already (its other points near the base in at least
+        ``REVEAL_SEEN`` of the footprint's cells: a complete model, or points sampled from one) hid
+        nothing, and passes."""
+        bottom, cells, lo, span = self._footprint(index)
+        mine = np.zeros(len(self.points), dtype=bool)
+        mine[index] = True
+        z = self.points[:, 2]
+        own = np.flatnonzero((z >= bottom - BASE_BELOW) & (z <= bottom + BASE_ABOVE) & ~mine)
+        okey = np.floor(self.points[own, :2] / BASE_CELL).astype(np.int64) - lo
+        okey = okey[np.all((okey >= 0) & (okey < span), axis=1)]
+        if np.isin(cells, okey[:, 0] * span[1] + okey[:, 1]).mean() >= REVEAL_SEEN:
+            return True
+        band, keys = self._base_band(other_tree, bottom, lo, span)
+        inside = np.isin(keys, cells)
+        band, keys = band[inside], keys[inside]
+        if len(band):
+            new = ~np.isfinite(self.tree.query(other_tree.data[band], distance_upper_bound=config.absent_distance)[0])
+            keys = keys[new]
+        return len(np.unique(keys)) >= min(config.min_revealed_cells, len(cells))
 
     def base_observed(self, index: np.ndarray, other_tree: cKDTree) -> float:
         """Share of the one-sided object's footprint (``BASE_CELL`` xy cells of ``points[index]``, z up)
         in which the other scan has a point from ``BASE_BELOW`` below to ``BASE_ABOVE`` above the
         object's lowest point: the floor (or the desk top) it stood on, in view once it is gone, and
         in view before it came. A gap in the other scan's coverage takes that surface with it."""
-        pts = self.points[index]
-        bottom = float(pts[:, 2].min())
-        key = np.floor(pts[:, :2] / BASE_CELL).astype(np.int64)
-        lo = key.min(axis=0)
-        key -= lo
-        span = key.max(axis=0) + 1
-        cells = np.unique(key[:, 0] * span[1] + key[:, 1])
-        other = other_tree.data
-        band = (other[:, 2] >= bottom - BASE_BELOW) & (other[:, 2] <= bottom + BASE_ABOVE)
-        okey = np.floor(other[band, :2] / BASE_CELL).astype(np.int64) - lo
-        okey = okey[np.all((okey >= 0) & (okey < span), axis=1)]
-        return float(np.isin(cells, okey[:, 0] * span[1] + okey[:, 1]).mean())
+        bottom, cells, lo, span = self._footprint(index)
+        return float(np.isin(cells, self._base_band(other_tree, bottom, lo, span)[1]).mean())
 
     def rests(self, index: np.ndarray, other_tree: cKDTree, config: ObjectsConfig) -> bool:
         """Does the one-sided object ``points[index]`` stand on something? Its lowest point is at

@@ -11,6 +11,7 @@ from scipy.spatial import cKDTree
 
 from pipeline.evaluation.metrics import rotation_error_deg, self_symmetries, transform_error
 from pipeline.objects import extract_objects, rotation_angle, voxel_components
+from pipeline.config import ObjectsConfig
 
 BOX = (0.5, 0.3, 0.4)
 CENTRE = np.array([1.0, 1.0, 0.2])           # standing on the floor z = 0
@@ -190,7 +191,15 @@ def test_removed_and_added_boxes(moved_scene):
     ref, ref_changed, res, res_changed, t, box_a = moved_scene
     n_floor = int((~ref_changed).sum())
     floor = ref[:n_floor]
-    # removed: the box is in the reference only
+    # removed: the box is in the reference only. A capture never sees the floor under a box: that
+    # the rescan shows it is what a removal reveals (min_revealed_cells); a complete model (here the
+    # fixture's floor, whole under the box) holds it already and passes too
+    hidden = np.all(np.abs(floor[:, :2] - np.asarray(CENTRE)[:2]) < np.asarray(BOX)[:2] / 2, axis=1)
+    assert hidden.sum() > 50
+    seen = np.concatenate([floor[~hidden], ref[n_floor:]])
+    seen_changed = np.r_[np.zeros(int((~hidden).sum()), bool), ref_changed[n_floor:]]
+    assert [o.change for o in extract_objects(seen, None, seen_changed, floor, None, np.zeros(n_floor, bool), [])] \
+        == ["removed"]
     objs = extract_objects(ref, None, ref_changed, floor, None, np.zeros(n_floor, bool), [])
     assert [o.change for o in objs] == ["removed"]
     assert objs[0].rescan is None and objs[0].transform is None
@@ -220,11 +229,12 @@ def test_tiny_clusters_are_dropped_and_real_objects_kept():
     floor = _floor()
     box = _box_points(BOX, CENTRE, 0.015, rng)
     speck = rng.uniform(-0.01, 0.01, size=(10, 3)) + [2.5, 2.5, 0.5]      # 10 points, 2 cm
-    ref = np.concatenate([floor, box, speck])
-    changed = np.r_[np.zeros(len(floor), bool), np.ones(len(box) + len(speck), bool)]
+    seen = floor[~np.all(np.abs(floor[:, :2] - CENTRE[:2]) < np.asarray(BOX)[:2] / 2, axis=1)]   # not under the box
+    ref = np.concatenate([seen, box, speck])
+    changed = np.r_[np.zeros(len(seen), bool), np.ones(len(box) + len(speck), bool)]
     objs = extract_objects(ref, None, changed, floor, None, np.zeros(len(floor), bool), [])
     assert len(objs) == 1 and objs[0].change == "removed"
-    assert not np.isin(np.arange(len(floor) + len(box), len(ref)), objs[0].reference.index).any()
+    assert not np.isin(np.arange(len(seen) + len(box), len(ref)), objs[0].reference.index).any()
     # the speck alone gives nothing
     only = np.zeros(len(ref), bool)
     only[-10:] = True

@@ -146,7 +146,7 @@ def _floor_support(points: np.ndarray) -> np.ndarray:
 
 
 OFF = dict(observed_share=0.0, max_continuation=1.0, max_support_share=1.0, floor_observed_share=0.0, max_rest_height=0.0,
-           base_observed_share=0.0, drop_support=False)   # the checks off
+           base_observed_share=0.0, min_revealed_cells=0, drop_support=False)   # the checks off
 
 
 def _extract(ref, ref_col, res, res_col, **config):
@@ -220,8 +220,10 @@ def test_step4_a_hole_that_takes_the_floor_is_no_removed_object(crop):
     # the floor around it too, and taking an object away leaves the floor (real suite: truly
     # removed objects 0.85-1.00 of the floor within 0.5 m observed; 8 of 25 hole pieces under)
     found = _hole_in(crop, CABINET, 0.25, 0.35)
-    assert found(observed_share=0.5, max_continuation=0.5, floor_observed_share=0.0, base_observed_share=0.0)
-    assert not found(observed_share=0.5, max_continuation=0.5, floor_observed_share=0.85, base_observed_share=0.0)
+    assert found(observed_share=0.5, max_continuation=0.5, floor_observed_share=0.0, base_observed_share=0.0,
+                 min_revealed_cells=0)
+    assert not found(observed_share=0.5, max_continuation=0.5, floor_observed_share=0.85, base_observed_share=0.0,
+                     min_revealed_cells=0)
 
 
 def test_step4_a_hole_through_the_real_table_continues_it(crop):
@@ -240,8 +242,8 @@ def test_step4_a_hole_high_in_real_furniture_stands_on_nothing(crop):
     # it; furniture goes or comes with its feet (real suite at fbec421: true one-sided objects
     # -0.05-0.18 m above the floor, 10 of the 14 false ones 0.21-0.87 m)
     found = _hole_in(crop, CABINET, 0.8, 0.3)
-    assert found(max_continuation=1.0, max_rest_height=0.0, base_observed_share=0.0)
-    assert not found(max_continuation=1.0, base_observed_share=0.0)
+    assert found(max_continuation=1.0, max_rest_height=0.0, base_observed_share=0.0, min_revealed_cells=0)
+    assert not found(max_continuation=1.0, base_observed_share=0.0, min_revealed_cells=0)
     assert not found()
 
 
@@ -256,8 +258,20 @@ def test_step4_a_hole_that_takes_what_it_stood_on_is_no_removed_object(crop):
     # an object away shows what it stood on (real suite: true removed / added objects 0.49-1.00,
     # four of the false ones 0.10-0.33)
     found = _hole_in(crop, OTHERPROP, 0.2, 0.3)
-    assert found(base_observed_share=0.0)
-    assert not found(base_observed_share=0.4)
+    assert found(base_observed_share=0.0, min_revealed_cells=0)
+    assert not found(base_observed_share=0.4, min_revealed_cells=0)
+    assert not found()
+
+
+def test_step4_a_hole_that_reveals_nothing_is_no_removed_object(crop):
+    # a 0.4 m ball missing from the rescan through the real table at 0.5 m: the piece it cuts out
+    # passes every other check (the table around it observed, its edge not mostly the table going
+    # on, it rests on the table's level top, the rescan holds that top in its footprint), but the
+    # rescan holds nothing there that the reference did not: taking a thing away shows what it hid
+    # (the floor or desk top under it). Real suite: the truly removed objects the other checks let
+    # through reveal 4-124 of their footprint's 10 cm cells, the five false ones (all hole pieces) 0
+    found = _hole_in(crop, TABLE, 0.5, 0.4)
+    assert found(min_revealed_cells=0)
     assert not found()
 
 
@@ -375,7 +389,7 @@ def test_a_tilted_real_scan_is_levelled(crop):
     from scipy.spatial.transform import Rotation
     pts, col, ins, nyu = crop
     gone = ins == np.bincount(ins[nyu == TABLE]).argmax()
-    res, res_col = _rescan(pts[~gone], col[~gone])
+    res, res_col = _rescan(*_without(pts, col, nyu, gone))
     tilt = np.eye(4)
     tilt[:3, :3] = Rotation.from_euler("x", 8, degrees=True).as_matrix()
     level = detect_changes(_scan(pts, col), _scan(res, res_col))
