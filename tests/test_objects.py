@@ -11,7 +11,6 @@ from scipy.spatial import cKDTree
 
 from pipeline.evaluation.metrics import rotation_error_deg, self_symmetries, transform_error
 from pipeline.objects import extract_objects, rotation_angle, voxel_components
-from pipeline.config import ObjectsConfig
 
 BOX = (0.5, 0.3, 0.4)
 CENTRE = np.array([1.0, 1.0, 0.2])           # standing on the floor z = 0
