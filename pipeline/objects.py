@@ -632,12 +632,12 @@ class _SideContext:
         span = key.max(axis=0) + 1
         return float(pts[:, 2].min()), np.unique(key[:, 0] * span[1] + key[:, 1]), lo, span
 
-    def _base_band(self, other_tree: cKDTree, bottom: float, lo: np.ndarray, span: np.ndarray):
-        """(indices into the other scan, their footprint cell keys): the other scan's points from
-        ``BASE_BELOW`` below to ``BASE_ABOVE`` above ``bottom`` inside the grid [lo, lo + span)."""
-        other = other_tree.data
-        band = np.flatnonzero((other[:, 2] >= bottom - BASE_BELOW) & (other[:, 2] <= bottom + BASE_ABOVE))
-        okey = np.floor(other[band, :2] / BASE_CELL).astype(np.int64) - lo
+    @staticmethod
+    def _base_band(points: np.ndarray, bottom: float, lo: np.ndarray, span: np.ndarray):
+        """(indices into ``points`` (M, 3), their footprint cell keys): the points from ``BASE_BELOW``
+        below to ``BASE_ABOVE`` above ``bottom`` inside the footprint grid [lo, lo + span)."""
+        band = np.flatnonzero((points[:, 2] >= bottom - BASE_BELOW) & (points[:, 2] <= bottom + BASE_ABOVE))
+        okey = np.floor(points[band, :2] / BASE_CELL).astype(np.int64) - lo
         inside = np.all((okey >= 0) & (okey < span), axis=1)
         return band[inside], okey[inside, 0] * span[1] + okey[inside, 1]
 
@@ -652,15 +652,10 @@ class _SideContext:
         ``REVEAL_SEEN`` of the footprint's cells: a complete model, or points sampled from one) hid
         nothing, and passes."""
         bottom, cells, lo, span = self._footprint(index)
-        mine = np.zeros(len(self.points), dtype=bool)
-        mine[index] = True
-        z = self.points[:, 2]
-        own = np.flatnonzero((z >= bottom - BASE_BELOW) & (z <= bottom + BASE_ABOVE) & ~mine)
-        okey = np.floor(self.points[own, :2] / BASE_CELL).astype(np.int64) - lo
-        okey = okey[np.all((okey >= 0) & (okey < span), axis=1)]
-        if np.isin(cells, okey[:, 0] * span[1] + okey[:, 1]).mean() >= REVEAL_SEEN:
+        held, held_keys = self._base_band(self.points, bottom, lo, span)
+        if np.isin(cells, held_keys[~np.isin(held, index)]).mean() >= REVEAL_SEEN:
             return True
-        band, keys = self._base_band(other_tree, bottom, lo, span)
+        band, keys = self._base_band(other_tree.data, bottom, lo, span)
         inside = np.isin(keys, cells)
         band, keys = band[inside], keys[inside]
         if len(band):
@@ -674,7 +669,7 @@ class _SideContext:
         object's lowest point: the floor (or the desk top) it stood on, in view once it is gone, and
         in view before it came. A gap in the other scan's coverage takes that surface with it."""
         bottom, cells, lo, span = self._footprint(index)
-        return float(np.isin(cells, self._base_band(other_tree, bottom, lo, span)[1]).mean())
+        return float(np.isin(cells, self._base_band(other_tree.data, bottom, lo, span)[1]).mean())
 
     def rests(self, index: np.ndarray, other_tree: cKDTree, config: ObjectsConfig) -> bool:
         """Does the one-sided object ``points[index]`` stand on something? Its lowest point is at
