@@ -323,6 +323,21 @@ class ObjectsConfig(_Strict):
         "a move clear of its old place has both places changed whole, and growth only takes in touching "
         "neighbours. 0 = every move grows (default: at 0.05 the real suite's precision is 0.96 instead of 0.95, but "
         "synthetic small moves lose 0.03 mean IoU where a move's extent is a thin slab). Ours.")
+    pair_robust_extent: bool = Field(
+        True, description="Pairing a removed with an added candidate compares their sizes by the diagonal of "
+        "the box between the 2nd and 98th percentiles of each axis, not the whole bounding box: a few stray "
+        "points of a neighbour that step 3 took along do not make the object look larger (real suite: a chair "
+        "slid along a table, 2.06 / 1.44 m -> 1.65 / 1.26 m, paired and moved instead of removed + added). Ours.")
+    moved_static_distance: float = Field(
+        0.02, ge=0, description="A moved candidate's points that the other scan holds within this distance (m) "
+        "at their own place leave it before growth: they are the surroundings or a touching neighbour that "
+        "step 3's supervoxels took along and that the motion also happens to explain (a wall a table slid "
+        "along). Growth takes back what of the object lies in its box. 0 = off (real suite with "
+        "pair_robust_extent: precision 0.977 -> 0.980). Ours.")
+    trim_seeds: bool = Field(
+        True, description="With grow_moved: a moved object's points that no motion explains better "
+        "(trim_moved's test, static_better) leave before growth, not only after it, so the box and hull "
+        "that growth works in are the object's own (real suite: precision 0.980 -> 0.981). Ours.")
     observed_share: float = Field(
         0.5, ge=0, le=1, description="A removed (added) object is kept only when at least this share of its "
         "unchanged surroundings is in the rescan (reference) too: where the other scan merely ends (part of "

@@ -415,6 +415,11 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
                         part = rest[comp == c]
                         if len(part) >= config.min_points:
                             queue.append([part, ib[:0]] if side == 0 else [ia[:0], part])
+                if config.moved_static_distance > 0:
+                    # what the other scan holds at its own place is the surroundings, not the object
+                    r = config.moved_static_distance
+                    keep_a &= ~(tree_res.query(a, distance_upper_bound=r)[0] < np.inf)
+                    keep_b &= ~(tree_ref.query(b, distance_upper_bound=r)[0] < np.inf)
                 ia, ib = ia[keep_a], ib[keep_b]
                 a, b = ref_points[ia], res_points[ib]
                 moved = transform_points(m, a)
@@ -873,6 +878,11 @@ def _merge_and_grow(found: list, ref_points: np.ndarray, res_points: np.ndarray,
         owner_b[obj[4][owner_b[obj[4]] < 0]] = k
     for k, obj in enumerate(merged):
         if obj[0] == "moved":
+            if config.trim_seeds:   # the growth box is the object's own, not its neighbours'
+                sa = obj[3][~static_better(ref_points[obj[3]], obj[2], tree_res, config)]
+                sb = obj[4][~static_better(res_points[obj[4]], np.linalg.inv(obj[2]), tree_ref, config)]
+                if min(len(sa), len(sb)) >= config.min_points:
+                    obj[3], obj[4] = sa, sb
             ia, ib = _grow_moved(obj[3], obj[4], obj[2], ref_points, res_points, tree_ref, tree_res, config, support)
             ia, ib = ia[(owner_a[ia] < 0) | (owner_a[ia] == k)], ib[(owner_b[ib] < 0) | (owner_b[ib] == k)]
             if len(ia) >= 3 and len(ib) >= 3:   # the whole object pins its motion down better
@@ -946,18 +956,9 @@ def _grow_moved(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, ref_points: np.nd
     Returns the grown (ia, ib), sorted.
     """
     inv = np.linalg.inv(m)
-    if config.grow_min_overlap > 0 and len(ia) and len(ib):
-        # a move clear of its old place: both places are changed whole, growth only takes in neighbours.
-        # The object's extent where it stood (its reference side and its rescan side carried back)
-        # against that extent where it stands, as plan-view boxes
-        ext = np.concatenate([ref_points[ia], transform_points(inv, res_points[ib])])
-        old, new = ext[:, :2], transform_points(m, ext)[:, :2]
-        lo = np.maximum(old.min(axis=0), new.min(axis=0))
-        hi = np.minimum(old.max(axis=0), new.max(axis=0))
-        inter = float(np.prod(np.clip(hi - lo, 0, None)))
-        area = min(float(np.prod(old.max(axis=0) - old.min(axis=0))), float(np.prod(new.max(axis=0) - new.min(axis=0))))
-        if inter < config.grow_min_overlap * max(area, 1e-12):
-            return np.sort(ia), np.sort(ib)
+    share = place_overlap(ia, ib, m, ref_points, res_points) if len(ia) and len(ib) else 1.0
+    if share < config.grow_min_overlap:
+        return np.sort(ia), np.sort(ib)
     sides = _box_growth(ia, ib, m, inv, ref_points, res_points, tree_ref, tree_res, config, support)
     if config.grow_hull_margin > 0 and (sum(len(np.union1d(own, add)) for own, add, _, _ in sides)
                                         < config.grow_hull_gain * (len(ia) + len(ib))):
@@ -971,6 +972,21 @@ def _grow_moved(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, ref_points: np.nd
                   body, box)
                  for (own, add, body, box), pts in zip(sides, (ref_points, res_points))]
     return np.union1d(sides[0][0], sides[0][1]), np.union1d(sides[1][0], sides[1][1])
+
+
+def place_overlap(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, ref_points: np.ndarray,
+                  res_points: np.ndarray) -> float:
+    """Share of the smaller plan-view box that a moved object's extent where it stood (its
+    reference side ``ref_points[ia]`` and its rescan side ``res_points[ib]`` carried back by
+    m^-1) and that extent where it stands (moved by ``m``, 4x4 reference -> rescan) have in
+    common: 0 for a move clear of its old place, near 1 for a turn in place."""
+    ext = np.concatenate([ref_points[ia], transform_points(np.linalg.inv(m), res_points[ib])])
+    old, new = ext[:, :2], transform_points(m, ext)[:, :2]
+    lo = np.maximum(old.min(axis=0), new.min(axis=0))
+    hi = np.minimum(old.max(axis=0), new.max(axis=0))
+    inter = float(np.prod(np.clip(hi - lo, 0, None)))
+    area = min(float(np.prod(old.max(axis=0) - old.min(axis=0))), float(np.prod(new.max(axis=0) - new.min(axis=0))))
+    return inter / max(area, 1e-12)
 
 
 def _spacing(points: np.ndarray) -> float:
@@ -1127,6 +1143,16 @@ def _substantial(a: np.ndarray, b: np.ndarray, config: ObjectsConfig) -> bool:
     return bool(hi - lo >= config.min_thickness)
 
 
+def _extent(points: np.ndarray, robust: bool) -> float:
+    """Diagonal (m) of the box of ``points`` (N, 3): the whole bounding box, or with ``robust`` the
+    box between the 2nd and 98th percentile of each axis (stray points do not count)."""
+    if robust:
+        lo, hi = np.percentile(points, [2, 98], axis=0)
+    else:
+        lo, hi = points.min(axis=0), points.max(axis=0)
+    return float(np.linalg.norm(hi - lo))
+
+
 def _pair_one_sided(cands: list, ref_points: np.ndarray, res_points: np.ndarray,
                     ref_colors: np.ndarray | None, res_colors: np.ndarray | None,
                     config: ObjectsConfig, max_pairs: int = 400, max_color_difference: float = MAX_COLOR_DIFFERENCE) -> list:
@@ -1145,10 +1171,10 @@ def _pair_one_sided(cands: list, ref_points: np.ndarray, res_points: np.ndarray,
     scored = []
     for i in removed:
         a = ref_points[cands[i][0]]
-        ea = np.linalg.norm(a.max(axis=0) - a.min(axis=0))
+        ea = _extent(a, config.pair_robust_extent)
         for j in added:
             b = res_points[cands[j][1]]
-            eb = np.linalg.norm(b.max(axis=0) - b.min(axis=0))
+            eb = _extent(b, config.pair_robust_extent)
             ratio = len(a) / len(b)
             if not (0.5 <= ratio <= 2.0 and 0.7 <= ea / max(eb, 1e-6) <= 1.4):
                 continue

@@ -612,3 +612,100 @@ def test_step4_growth_of_a_chair_turned_under_a_table_keeps_to_the_chair():
     assert table_without > 40                  # without the check: the table top grows into the chair
     assert table_with < 0.2 * table_without
     assert own >= 0.9 * own_without            # the chair itself stays
+
+
+def test_step4_a_few_stray_points_do_not_keep_a_move_from_pairing(crop):
+    # a real table moved 0.6 m: its old place is a reference-only candidate, its new place a
+    # rescan-only one. Step 3 took a few points of a neighbour 1 m away into the old place (4, 1.5 %
+    # of it): the whole bounding box's diagonal then says the old place is half again the size of
+    # the new one and the pairing refused it (real suite, touching-scene0002_00-7040: diagonals 2.06 /
+    # 1.44 m, a moved chair reported removed + added, mean IoU 0.73; measured between the 2nd and 98th
+    # percentiles, 1.65 / 1.26, it pairs: moved, 0.78, precision 0.87 -> 0.97)
+    from pipeline.objects import _pair_one_sided
+    pts, col, _, nyu = crop
+    table, motion, res, res_col = _moved_table(crop, 0.6)
+    old = np.flatnonzero(table)[::2]   # about as many points as the rescan's sparser sampling holds
+    new = np.flatnonzero(cKDTree(transform_points(motion, pts[table])).query(res)[0] < 0.02)
+    far = np.linalg.norm(pts[:, :2] - pts[table, :2].mean(axis=0), axis=1)
+    stray = np.flatnonzero((far > 1.6) & (nyu != 2))[:4]   # a neighbour's specks, 1.5 % of the old place
+    cands = [[np.concatenate([old, stray]), new[:0]], [old[:0], new]]
+
+    def changes(**config):
+        out = _pair_one_sided(cands, pts, res, col, res_col, ObjectsConfig(**config))
+        return sorted("moved" if len(a) and len(b) else "one-sided" for a, b in out)
+    assert changes(pair_robust_extent=False) == ["one-sided", "one-sided"]    # refused by the box's size
+    assert changes(pair_robust_extent=True) == ["moved"]
+
+
+def _slid_beside_the_wall(crop, spill: float = 0.1):
+    """The crop's largest real table slid 0.25 m along the wall and curtain it stands by, captured
+    anew without misalignment (as the alignment stage leaves it), with step 3's spill: the wall and
+    curtain points within ``spill`` m of the table changed in both scans. Returns (table (N,) bool,
+    rescan table (M,) bool, wall spill (N,) bool, rescan wall spill (M,) bool, motion, rescan points,
+    rescan colours, reference changed, rescan changed)."""
+    pts, col, ins, nyu = crop
+    table = ins == np.bincount(ins[nyu == TABLE]).argmax()
+    motion = np.eye(4)
+    motion[1, 3] = 0.25
+    order = np.concatenate([np.flatnonzero(~table), np.flatnonzero(table)])
+    after = np.concatenate([pts[~table], transform_points(motion, pts[table])])
+    idx, info = simulate_rescan(after, col[order], np.zeros((0, 3)), np.random.default_rng(0), CLEAN)
+    res, res_col, res_nyu, res_table = info["points"], col[order][idx], nyu[order][idx], table[order][idx]
+    wall_a = np.isin(nyu, [1, 16]) & (cKDTree(pts[table]).query(pts)[0] < spill)
+    wall_b = np.isin(res_nyu, [1, 16]) & (cKDTree(res[res_table]).query(res)[0] < spill)
+    return (table, res_table, wall_a, wall_b, motion, res, res_col,
+            _gaps(pts, res) | wall_a, _gaps(res, pts) | wall_b)
+
+
+def test_step4_what_the_other_scan_holds_in_place_leaves_a_moved_candidate(crop):
+    # a real table slid along the wall: the wall strip that step 3's supervoxels took along slides
+    # onto the wall too, so the motion "explains" it and it stayed in the moved candidate (and its
+    # growth box). The other scan holds it at its own place (median 1.5 cm off): it is the
+    # surroundings, and with objects.moved_static_distance (2 cm) it leaves before growth (real
+    # suite with the robust pairing extent: mean IoU 0.908 -> 0.910, precision 0.977 -> 0.980;
+    # turned-scene0006_02 0.76 -> 0.82, moved-scene0002_01 0.92 -> 0.94)
+    pts, col = crop[0], crop[1]
+    table, res_table, wall_a, wall_b, _, res, res_col, ca, cb = _slid_beside_the_wall(crop)
+
+    def seed(**config):   # the moved candidate as step 4 keeps it, before growth and the final trim
+        objs = extract_objects(pts, col, ca, res, res_col, cb, [],
+                               ObjectsConfig(grow_moved=False, trim_moved=0.0, **config))
+        assert [o.change for o in objs] == ["moved"]
+        o = objs[0]
+        return (int(wall_a[o.reference.index].sum() + wall_b[o.rescan.index].sum()),
+                int(table[o.reference.index].sum() + res_table[o.rescan.index].sum()))
+    wall_without, table_without = seed(moved_static_distance=0.0)
+    wall_with, table_with = seed(moved_static_distance=0.02)
+    assert wall_without > 0.5 * (wall_a.sum() + wall_b.sum())      # without: most of the strip stays
+    assert wall_with < 0.4 * wall_without
+    assert table_with >= 0.95 * table_without                       # the table's changed points stay
+
+
+def test_step4_growth_starts_from_the_seed_points_that_the_motion_explains(crop):
+    # objects.trim_seeds: the points of a moved object that no motion explains better (the final
+    # trim's test, static_better) leave before growth, so growth's box and hull are the object's
+    # own; without it they leave only after growth, and the box they widened has taken in what
+    # stands by the object (real suite: mean IoU 0.9097 -> 0.9104, precision 0.980 -> 0.981;
+    # turned-scene0006_02 0.82 -> 0.84, touching-scene0004_00 0.90 -> 0.91)
+    from pipeline.objects import _merge_and_grow, static_better
+    pts = crop[0]
+    table, res_table, _, _, motion, res, _, ca, cb = _slid_beside_the_wall(crop)
+    cabinet = np.isin(crop[3], [CABINET]) & (cKDTree(pts[table]).query(pts)[0] < 0.1)   # step 3's spill
+    ia = np.union1d(np.flatnonzero(table & ca), np.flatnonzero(cabinet))
+    ib = np.flatnonzero(res_table & cb)
+    trees, sup = (cKDTree(pts), cKDTree(res)), (_floor_support(pts), _floor_support(res))
+    flagged = ia[static_better(pts[ia], motion, trees[1], ObjectsConfig())]
+    assert np.isin(flagged, np.flatnonzero(cabinet)).mean() > 0.8 and len(flagged) >= 10
+
+    def grown(**config):
+        (_, _, _, ga, gb), = _merge_and_grow([["moved", 0.9, motion, ia, ib]], pts, res, *trees,
+                                             ObjectsConfig(**config), sup)
+        return ga, gb
+    ga, _ = grown(trim_seeds=False)
+    assert np.isin(flagged, ga).all()                 # without: they stay through growth
+    others_without, table_without = (~table[ga]).sum(), table[ga].sum()
+    ga, gb = grown(trim_seeds=True)
+    assert np.isin(flagged, ga).mean() < 0.3          # with: most left before it (the box re-takes a few)
+    assert (~table[ga]).sum() < 0.8 * others_without  # and the growth took in less beside the table
+    assert table[ga].sum() >= 0.97 * table_without and res_table[gb].sum() >= 0.8 * res_table.sum()
+
