@@ -302,6 +302,12 @@ class ObjectsConfig(_Strict):
                                   "points lie this close (m) are parts of one object and merged.")
     grow_moved: bool = Field(True, description="Grow a moved object by the points of its extent that its motion "
                              "explains (after a small motion most of it is consistent with no motion too).")
+    grow_min_area_box: bool = Field(
+        True, description="With grow_moved: the growth box is turned to the smallest-area rectangle around the "
+        "object's footprint, not to the footprint's principal axes: a near-square or irregular footprint's "
+        "principal axes can lie far off its sides (a real chair: 44 deg, its box 1.05 instead of 0.66 m^2), "
+        "and the larger box takes in what stands beside the object (real suite: mean IoU 0.910 -> 0.912, "
+        "floor-coloured 0.902 -> 0.918). False = principal axes. Ours.")
     grow_hull_margin: float = Field(
         0.02, ge=0, description="With grow_moved: a move whose changed points were most of the object already "
         "(see grow_hull_gain) grows only by points within this distance (m) of the convex hull of its points (its "

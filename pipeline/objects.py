@@ -1027,12 +1027,11 @@ def _box_growth(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, inv: np.ndarray, 
             out.append((own, own[:0], pts[own], own[:0]))
             continue
         both = np.concatenate([pts[own], transform_points(back, opts[other])])
-        # the box is aligned with the footprint's principal axes and starts 2 cm above the
+        # the box is aligned with the footprint (footprint_axes) and starts 2 cm above the
         # object's lowest point (the floor it stands on is not part of it)
         xy = both[:, :2] - both[:, :2].mean(axis=0)
-        _, _, axes = np.linalg.svd(xy[:: max(1, len(xy) // 5000)], full_matrices=False)
         frame = np.eye(3)
-        frame[:2, :2] = axes
+        frame[:2, :2] = footprint_axes(xy, config.grow_min_area_box)
         local = both @ frame.T
         lo, hi = local.min(axis=0) - margin, local.max(axis=0) + margin
         lo[2] += margin + 0.02
@@ -1044,6 +1043,30 @@ def _box_growth(ia: np.ndarray, ib: np.ndarray, m: np.ndarray, inv: np.ndarray, 
         ok = tree_other.query(transform_points(t, pts[inside]), distance_upper_bound=d)[0] < np.inf
         out.append((own, inside[ok], both, inside))
     return out
+
+
+def footprint_axes(xy: np.ndarray, min_area: bool = True) -> np.ndarray:
+    """(2, 2) rows: the plan-view axes of a footprint ``xy`` (N, 2, m), for a box around it.
+
+    With ``min_area`` the sides of the smallest-area rectangle that holds the points (one side
+    lies on an edge of their convex hull, so the hull's edge directions are tried); otherwise
+    the principal axes of the points, which for a near-square footprint can lie far off its
+    sides (a chair: 19 deg off, a box a third larger in area)."""
+    if min_area and len(xy) >= 3:
+        try:
+            hull = xy[ConvexHull(xy).vertices]
+        except QhullError:
+            hull = None
+        if hull is not None:
+            edges = np.roll(hull, -1, axis=0) - hull
+            angles = np.unique(np.mod(np.arctan2(edges[:, 1], edges[:, 0]), np.pi / 2))
+            c, s = np.cos(angles), np.sin(angles)
+            u = hull[None, :, 0] * c[:, None] + hull[None, :, 1] * s[:, None]      # (A, H) along each side
+            v = -hull[None, :, 0] * s[:, None] + hull[None, :, 1] * c[:, None]     # and across it
+            best = int(np.argmin(np.ptp(u, axis=1) * np.ptp(v, axis=1)))
+            return np.array([[c[best], s[best]], [-s[best], c[best]]])
+    _, _, axes = np.linalg.svd(xy[:: max(1, len(xy) // 5000)], full_matrices=False)
+    return axes
 
 
 def _in_hull(body: np.ndarray, points: np.ndarray, margin: float) -> np.ndarray:

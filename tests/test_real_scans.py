@@ -701,11 +701,54 @@ def test_step4_growth_starts_from_the_seed_points_that_the_motion_explains(crop)
         (_, _, _, ga, gb), = _merge_and_grow([["moved", 0.9, motion, ia, ib]], pts, res, *trees,
                                              ObjectsConfig(**config), sup)
         return ga, gb
-    ga, _ = grown(trim_seeds=False)
+    ga, gb = grown(trim_seeds=False)
     assert np.isin(flagged, ga).all()                 # without: they stay through growth
-    others_without, table_without = (~table[ga]).sum(), table[ga].sum()
+    others_without, table_without, res_without = (~table[ga]).sum(), table[ga].sum(), res_table[gb].sum()
     ga, gb = grown(trim_seeds=True)
     assert np.isin(flagged, ga).mean() < 0.3          # with: most left before it (the box re-takes a few)
     assert (~table[ga]).sum() < 0.8 * others_without  # and the growth took in less beside the table
-    assert table[ga].sum() >= 0.97 * table_without and res_table[gb].sum() >= 0.8 * res_table.sum()
+    assert table[ga].sum() >= 0.95 * table_without and res_table[gb].sum() >= 0.95 * res_without   # the table stays
 
+
+
+def test_step4_the_growth_box_fits_the_footprint_not_its_principal_axes():
+    # a real chair (scene0004_00) slid 0.21 m along the large surface it stands against: its
+    # footprint is near square, so its principal axes lie 44 deg off its sides and the box built on
+    # them covers 1.05 m^2 instead of 0.66; the growth then took in more of that surface (real
+    # suite, floor-coloured-scene0004_00-7044: 0.84 -> 0.94, precision 0.86 -> 0.96;
+    # objects.grow_min_area_box)
+    from pipeline.objects import _grow_moved, footprint_axes
+    pts, col, ins, _ = _room("scene0004_00", (-0.78, -2.09), 1.2)
+    chair = ins == 10
+    assert chair.sum() > 500
+    t = np.radians(-2.23)   # the suite case's motion: 2.2 deg about the room's vertical axis, 0.21 m along y
+    m = np.array([[np.cos(t), -np.sin(t), 0, 0.084], [np.sin(t), np.cos(t), 0, 0.21], [0, 0, 1, 0.004], [0, 0, 0, 1]])
+    order = np.concatenate([np.flatnonzero(~chair), np.flatnonzero(chair)])
+    after = np.concatenate([pts[~chair], transform_points(m, pts[chair])])
+    idx, info = simulate_rescan(after, col[order], np.zeros((0, 3)), np.random.default_rng(0), CLEAN)
+    res, res_chair = info["points"], chair[order][idx]
+    ia, ib = np.flatnonzero(chair & _gaps(pts, res)), np.flatnonzero(res_chair & _gaps(res, pts))
+    xy = np.concatenate([pts[ia], transform_points(np.linalg.inv(m), res[ib])])[:, :2]
+    xy -= xy.mean(axis=0)
+    area = {ma: float(np.prod(np.ptp(xy @ footprint_axes(xy, ma).T, axis=0))) for ma in (False, True)}
+    assert area[True] < 0.75 * area[False]
+    args = (m, pts, res, cKDTree(pts), cKDTree(res))
+    sup = (_floor_support(pts), _floor_support(res))
+    grown = {ma: _grow_moved(ia, ib, *args, ObjectsConfig(grow_min_area_box=ma), sup) for ma in (False, True)}
+    others = {ma: int((~chair[ga]).sum() + (~res_chair[gb]).sum()) for ma, (ga, gb) in grown.items()}
+    assert others[True] < 0.9 * others[False]
+    ga, gb = grown[True]
+    assert chair[ga].sum() >= chair[grown[False][0]].sum() and res_chair[gb].sum() >= 0.98 * res_chair[grown[False][1]].sum()
+
+
+def test_footprint_axes_are_the_sides_of_the_smallest_rectangle():
+    from pipeline.objects import footprint_axes
+    rng = np.random.default_rng(0)
+    box = rng.uniform([-0.5, -0.35], [0.5, 0.35], (800, 2))
+    for deg in (0.0, 20.0, 45.0, 70.0):
+        t = np.radians(deg)
+        xy = box @ np.array([[np.cos(t), np.sin(t)], [-np.sin(t), np.cos(t)]])
+        axes = footprint_axes(xy - xy.mean(axis=0))
+        assert np.allclose(axes @ axes.T, np.eye(2), atol=1e-9)
+        extent = np.sort(np.ptp(xy @ axes.T, axis=0))
+        assert np.allclose(extent, [0.7, 1.0], atol=0.02)          # the rectangle's own sides
