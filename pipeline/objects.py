@@ -64,6 +64,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
+from .alignment import robust_extent
 from .config import ObjectsConfig
 from .io import transform_points
 from .registration import plausible_motions
@@ -404,8 +405,10 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
                 onto_b, onto_a = (tree_res, tree_ref) if config.fit_on_scene else (tree_b, tree_a)
                 keep_a = onto_b.query(transform_points(m, a), distance_upper_bound=2 * d)[0] < np.inf
                 keep_b = onto_a.query(transform_points(np.linalg.inv(m), b), distance_upper_bound=2 * d)[0] < np.inf
-                static_a = ~keep_a & (tree_res.query(a, distance_upper_bound=d)[0] < np.inf)
-                static_b = ~keep_b & (tree_ref.query(b, distance_upper_bound=d)[0] < np.inf)
+                r = config.moved_static_distance   # distance to the other scan at their own place, once
+                at_a = tree_res.query(a, distance_upper_bound=max(d, r))[0]
+                at_b = tree_ref.query(b, distance_upper_bound=max(d, r))[0]
+                static_a, static_b = ~keep_a & (at_a < d), ~keep_b & (at_b < d)
                 for rest, side in ((ia[~keep_a & ~static_a], 0), (ib[~keep_b & ~static_b], 1)):
                     pts = (ref_points if side == 0 else res_points)[rest]
                     if len(rest) < config.min_points:
@@ -415,11 +418,9 @@ def extract_objects(ref_points: np.ndarray, ref_colors: np.ndarray | None, ref_c
                         part = rest[comp == c]
                         if len(part) >= config.min_points:
                             queue.append([part, ib[:0]] if side == 0 else [ia[:0], part])
-                if config.moved_static_distance > 0:
-                    # what the other scan holds at its own place is the surroundings, not the object
-                    r = config.moved_static_distance
-                    keep_a &= ~(tree_res.query(a, distance_upper_bound=r)[0] < np.inf)
-                    keep_b &= ~(tree_ref.query(b, distance_upper_bound=r)[0] < np.inf)
+                if r > 0:   # what the other scan holds at its own place is the surroundings, not the object
+                    keep_a &= ~(at_a < r)
+                    keep_b &= ~(at_b < r)
                 ia, ib = ia[keep_a], ib[keep_b]
                 a, b = ref_points[ia], res_points[ib]
                 moved = transform_points(m, a)
@@ -1166,16 +1167,6 @@ def _substantial(a: np.ndarray, b: np.ndarray, config: ObjectsConfig) -> bool:
     return bool(hi - lo >= config.min_thickness)
 
 
-def _extent(points: np.ndarray, robust: bool) -> float:
-    """Diagonal (m) of the box of ``points`` (N, 3): the whole bounding box, or with ``robust`` the
-    box between the 2nd and 98th percentile of each axis (stray points do not count)."""
-    if robust:
-        lo, hi = np.percentile(points, [2, 98], axis=0)
-    else:
-        lo, hi = points.min(axis=0), points.max(axis=0)
-    return float(np.linalg.norm(hi - lo))
-
-
 def _pair_one_sided(cands: list, ref_points: np.ndarray, res_points: np.ndarray,
                     ref_colors: np.ndarray | None, res_colors: np.ndarray | None,
                     config: ObjectsConfig, max_pairs: int = 400, max_color_difference: float = MAX_COLOR_DIFFERENCE) -> list:
@@ -1191,13 +1182,19 @@ def _pair_one_sided(cands: list, ref_points: np.ndarray, res_points: np.ndarray,
     added = [i for i, (ia, ib) in enumerate(cands) if len(ib) and not len(ia)]
     if not removed or not added or len(removed) * len(added) > max_pairs:
         return cands
+
+    def extent(points: np.ndarray) -> float:   # a few stray points do not make it larger
+        if config.pair_robust_extent:
+            return robust_extent(points)
+        return float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+    extents = {j: extent(res_points[cands[j][1]]) for j in added}
     scored = []
     for i in removed:
         a = ref_points[cands[i][0]]
-        ea = _extent(a, config.pair_robust_extent)
+        ea = extent(a)
         for j in added:
             b = res_points[cands[j][1]]
-            eb = _extent(b, config.pair_robust_extent)
+            eb = extents[j]
             ratio = len(a) / len(b)
             if not (0.5 <= ratio <= 2.0 and 0.7 <= ea / max(eb, 1e-6) <= 1.4):
                 continue
