@@ -683,9 +683,9 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
         return float(ev.fitness), float(ev.inlier_rmse)
 
     eye = np.eye(4)
-    ov_eye = overlap(eye)
     if cfg.mode == "off":
         fit, rmse = fit_stats(eye)
+        ov_eye = overlap(eye)
         return Alignment(eye, "off", "off", fit, rmse, ov_eye, _confidence(ov_eye, cfg), up_ref,
                          seconds=time.perf_counter() - t0)
 
@@ -701,12 +701,14 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
     fine = agree or cfg.mode == "refine"
     if fine:
         m_icp, _, _ = robust_icp(src, ref, m_icp, cfg, scales=(0.5,))
-    ov_icp = overlap(m_icp)
+    search = cfg.mode == "auto" and not agree
+    # the current pose's overlap is compared only in the search (else the polished pose's is the one)
+    ov_icp = overlap(m_icp) if search else None
     candidates = [("icp", m_icp, ov_icp)]
     margin = 1.0
     up_res = None
     search_s = None
-    if cfg.mode == "auto" and not agree:
+    if search:
         ts = time.perf_counter()
         up_res = estimate_up(res_probe, res_probe_normals)
         hyps = []
@@ -753,7 +755,9 @@ def align_scans(ref_points: np.ndarray, res_points: np.ndarray, cfg: AlignmentCo
                    scales=(0.5,), kernel=cfg.icp_distance)[0]
     ov = overlap(m)
     if name == "icp" and (max_motion(m, res_xyz) <= cfg.keep_motion or fit_cost(m) >= fit_cost(eye)):
-        name, m, ov = "identity", eye, ov_eye   # a refinement that fits no closer is not applied
+        name, m, ov = "identity", eye, overlap(eye)   # a refinement that fits no closer is not applied
+    if candidates[0][2] is None:
+        candidates[0] = (candidates[0][0], candidates[0][1], ov)
     # Open3D's threaded ICP differs in the last bits from run to run (~1e-16); the later stages
     # amplify that (the rescan's descriptors, then which matches are mutual: on a real pair 1 run
     # in 8 under load lost its transform). Rounded to 1e-10 (m, and per matrix entry) every run

@@ -98,9 +98,50 @@ def difference_threshold(diffs: np.ndarray, config: DetectionConfig) -> float:
     if diffs.size == 0:
         return float("inf")
     counts, centres = histogram(diffs, config.histogram_bins, config.max_difference)
-    counts = counts / counts.sum()
-    t, _ = ght(counts, centres, config.ght_nu, config.ght_tau, config.ght_kappa, config.ght_omega)
+    return histogram_threshold(counts, centres, config)
+
+
+def histogram_threshold(counts: np.ndarray, centres: np.ndarray, config: DetectionConfig) -> float:
+    """:func:`difference_threshold` from the histogram (``counts`` (B,), bin ``centres`` (B,) m)
+    of the absolute differences clipped to [0, ``max_difference``] on ``histogram_bins`` bins."""
+    total = counts.sum()
+    if total == 0:
+        return float("inf")
+    t, _ = ght(np.asarray(counts, dtype=np.float64) / total, centres, config.ght_nu, config.ght_tau,
+               config.ght_kappa, config.ght_omega)
     return float(max(t, config.min_difference))
+
+
+def pooled_differences(d_s: list[np.ndarray], d_r: list[np.ndarray], config: DetectionConfig
+                       ) -> tuple[float, int, list[tuple[np.ndarray, np.ndarray, np.ndarray]]]:
+    """Step 1's threshold over the pixels of every view, in one pass over the renders.
+
+    ``d_s``, ``d_r``: per view, the (H, W) depth renders (m, ``inf`` where nothing is hit) of
+    the reference and the rescan. A pixel is valid where both hit a surface (D_S - D_R finite:
+    inf - inf is nan, inf - x is inf); the |D_S - D_R| of the valid pixels of all views form one
+    histogram (:func:`pipeline.threshold.histogram`'s bins), thresholded as
+    :func:`difference_threshold` does on the pooled values (the same counts, so the same
+    threshold), without holding the pooled values. Returns the threshold (m), the number of
+    valid pixels and, per view, the valid pixels over ``min_difference`` (the only ones a
+    threshold can pass): their flat pixel indices (K,), |D_S - D_R| (K,) and whether the
+    reference is the nearer side there (K,) bool.
+    """
+    bins, upper = config.histogram_bins, config.max_difference
+    edges = np.linspace(0.0, upper, bins + 1)
+    counts = np.zeros(bins, dtype=np.int64)
+    candidates, n_valid = [], 0
+    for a, b in zip(d_s, d_r):
+        with np.errstate(invalid="ignore"):
+            d = (a - b).ravel()
+        ad = np.abs(d)
+        v = ad[ad < np.inf]   # nan (both missed) compares false
+        n_valid += v.size
+        counts += np.histogram(np.minimum(v, upper), bins=edges)[0]
+        c = np.flatnonzero(ad > config.min_difference)
+        c = c[ad[c] < np.inf]
+        candidates.append((c, ad[c], d[c] < 0))
+    threshold = histogram_threshold(counts, 0.5 * (edges[:-1] + edges[1:]), config) if n_valid else float("inf")
+    return threshold, n_valid, candidates
 
 
 def dedup(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -136,7 +177,8 @@ def detect_initial_changes(reference: Scan, rescan: Scan, cameras: list[Camera],
                            progress: Callable[[float], None] | None = None,
                            renders: tuple[Renders, Renders] | None = None,
                            coverage: float | None = None,
-                           trees: tuple[cKDTree, cKDTree] | None = None) -> InitialDetections:
+                           trees: tuple[cKDTree, cKDTree] | None = None,
+                           gaps: tuple[np.ndarray, np.ndarray] | None = None) -> InitialDetections:
     """Step 1 on two aligned scans seen from ``cameras`` (see module docstring).
 
     ``renders`` may pass the pre-rendered (reference, rescan) :class:`Renders`; else they are
@@ -144,6 +186,8 @@ def detect_initial_changes(reference: Scan, rescan: Scan, cameras: list[Camera],
     ``coverage`` may pass :func:`reference_coverage` of this reference, these cameras and its
     depths (it depends on the reference alone: a scene caches it); else it is computed.
     ``trees`` may pass the (reference, rescan) cKDTrees of the scans' points; else they are built.
+    ``gaps`` may pass :func:`scan_gaps` of the reference and of the rescan; else the distances
+    are queried where needed.
     ``progress`` receives the fraction of this step done.
     """
     config = config or DetectionConfig()
@@ -153,42 +197,42 @@ def detect_initial_changes(reference: Scan, rescan: Scan, cameras: list[Camera],
         renders = (render_scan(reference, cameras, config.splat_radius_factor * reference.spacing, sub(0.0, 0.4)),
                    render_scan(rescan, cameras, config.splat_radius_factor * rescan.spacing, sub(0.4, 0.8)))
     (d_s, shown_s), (d_r, shown_r) = renders
-    # D_S - D_R per view: finite exactly where both renders hit a surface (inf - inf is nan,
-    # inf - x is inf); the valid pixels' absolute differences are pooled
-    with np.errstate(invalid="ignore"):
-        signed = [a - b for a, b in zip(d_s, d_r)]
-    valid = [np.isfinite(d) for d in signed]
-    pooled = np.concatenate([np.abs(d[v]) for d, v in zip(signed, valid)]) if signed else np.zeros(0)
-    threshold = difference_threshold(pooled, config)
+    threshold, n_valid, candidates = pooled_differences(d_s, d_r, config)
 
     # per side, per view: the changed pixels where that side is nearer, as (point index, depth)
     # pairs where the render says which point each pixel shows, else back-projected (x, y, z, depth)
     ref_det, res_det, changed_px = [], [], 0
-    for i, (a, b, d, ok, cam) in enumerate(zip(d_s, d_r, signed, valid, cameras)):
-        changed = ok & (np.abs(d) > threshold)
-        changed_px += int(changed.sum())
-        for depth, shown, nearer, out in ((a, shown_s, changed & (d < 0), ref_det),
-                                          (b, shown_r, changed & (d > 0), res_det)):
-            if not nearer.any():
+    for i, ((px, diff, ref_nearer), a, b, cam) in enumerate(zip(candidates, d_s, d_r, cameras)):
+        changed = diff > threshold
+        changed_px += int(np.count_nonzero(changed))
+        for depth, shown, pick, out in ((a, shown_s, changed & ref_nearer, ref_det),
+                                        (b, shown_r, changed & ~ref_nearer, res_det)):
+            if not pick.any():
                 continue
+            sel = px[pick]
             if shown is not None:
-                out.append((shown[i][nearer], depth[nearer]))
+                out.append((shown[i].ravel()[sel], depth.ravel()[sel]))
             else:
-                out.append(np.column_stack([backproject(depth, cam, nearer), depth[nearer]]))
+                mask = np.zeros(depth.size, dtype=bool)
+                mask[sel] = True
+                mask = mask.reshape(depth.shape)
+                out.append(np.column_stack([backproject(depth, cam, mask), depth[mask]]))
     if progress:
         progress(0.9)
     ref_tree, res_tree = trees if trees is not None else (cKDTree(reference.points), cKDTree(rescan.points))
-    tolerance = surface_gap_tolerance(reference.points, rescan.points, ref_tree, res_tree, config)
+    gap_ref, gap_res = gaps if gaps is not None else (None, None)
+    tolerance = surface_gap_tolerance(reference.points, rescan.points, ref_tree, res_tree, config,
+                                      gaps=gaps)
     ref_changed = changed_scan_points(reference, res_tree, shown_depth(reference, ref_tree, ref_det, config),
-                                      tolerance, config)
+                                      tolerance, config, gap=gap_ref)
     res_changed = changed_scan_points(rescan, ref_tree, shown_depth(rescan, res_tree, res_det, config),
-                                      tolerance, config)
+                                      tolerance, config, gap=gap_res)
     if coverage is None:
         coverage = reference_coverage(reference, d_s, cameras)
     if progress:
         progress(1.0)
     return InitialDetections(reference.points[ref_changed], rescan.points[res_changed], ref_changed, res_changed,
-                             threshold, int(pooled.size), changed_px, coverage, tolerance)
+                             threshold, n_valid, changed_px, coverage, tolerance)
 
 
 def reference_coverage(reference: Scan, depths: list[np.ndarray], cameras: list[Camera]) -> float:
@@ -202,8 +246,29 @@ GAP_SAMPLE = 20000   # points per side on which the point-to-scan distances are 
 GAP_CAP = 0.25       # m: farther points are changed or unseen by the other scan, not its noise
 
 
+def scan_gaps(points: np.ndarray, other_tree: cKDTree) -> np.ndarray:
+    """(N,) distance (m) from each of ``points`` (N, 3) to the nearest point of the other scan
+    (``other_tree``), ``inf`` where it is ``GAP_CAP`` or more. Steps 1 and 3 read the distances
+    they need from it (each is the very value a query of that point alone returns)."""
+    return other_tree.query(points, distance_upper_bound=GAP_CAP, workers=-1)[0]
+
+
+def _gaps_of(idx: np.ndarray, points: np.ndarray, other_tree: cKDTree, gap: np.ndarray | None,
+             limit: np.ndarray) -> np.ndarray:
+    """(K,) distance (m) from points[idx] to the other scan, exact wherever it is below
+    ``limit`` (K,) m or ``limit`` is below ``GAP_CAP`` (else ``inf`` stands for "over the limit"):
+    from ``gap`` (:func:`scan_gaps`) where given, queried where it is not or cannot tell."""
+    if gap is None:
+        return other_tree.query(points[idx], workers=-1)[0]
+    g = gap[idx]
+    redo = np.flatnonzero(~np.isfinite(g) & (limit >= GAP_CAP))
+    if len(redo):
+        g[redo] = other_tree.query(points[idx[redo]], workers=-1)[0]
+    return g
+
+
 def surface_gap_tolerance(points_a: np.ndarray, points_b: np.ndarray, tree_a: cKDTree, tree_b: cKDTree,
-                          config: DetectionConfig) -> float:
+                          config: DetectionConfig, gaps: tuple[np.ndarray, np.ndarray] | None = None) -> float:
     """The distance (m) within which an unchanged point of one scan lies from the other scan.
 
     With ``surface_tolerance`` a number, that number. With ``'auto'``: ``tolerance_factor`` x the
@@ -212,20 +277,24 @@ def surface_gap_tolerance(points_a: np.ndarray, points_b: np.ndarray, tree_a: cK
     [``tolerance_min``, ``tolerance_max``]. The median measures what an unchanged surface looks
     like between these two scans: the two samplings' spacing, the sensor noise and the residual
     misalignment together; changes are a minority and barely move it.
-    points_a (N, 3), points_b (M, 3) m with their cKDTrees.
+    points_a (N, 3), points_b (M, 3) m with their cKDTrees; ``gaps``: their :func:`scan_gaps`
+    when already measured (the sample's distances are read from them).
     """
     if config.surface_tolerance != "auto":
         return float(config.surface_tolerance)
     rng = np.random.default_rng(0)
-    gaps = []
-    for pts, other in ((points_a, tree_b), (points_b, tree_a)):
-        sample = pts[rng.permutation(len(pts))[:GAP_SAMPLE]]
-        d, _ = other.query(sample, distance_upper_bound=GAP_CAP, workers=-1)
-        gaps.append(d[np.isfinite(d)])
-    gaps = np.concatenate(gaps)
-    if gaps.size == 0:
+    sampled = []
+    for k, (pts, other) in enumerate(((points_a, tree_b), (points_b, tree_a))):
+        pick = rng.permutation(len(pts))[:GAP_SAMPLE]
+        if gaps is not None:
+            d = gaps[k][pick]
+        else:
+            d, _ = other.query(pts[pick], distance_upper_bound=GAP_CAP, workers=-1)
+        sampled.append(d[np.isfinite(d)])
+    sampled = np.concatenate(sampled)
+    if sampled.size == 0:
         return float(config.tolerance_max)
-    return float(np.clip(config.tolerance_factor * np.median(gaps), config.tolerance_min, config.tolerance_max))
+    return float(np.clip(config.tolerance_factor * np.median(sampled), config.tolerance_min, config.tolerance_max))
 
 
 def shown_depth(scan: Scan, own_tree: cKDTree, detections: list, config: DetectionConfig) -> np.ndarray:
@@ -254,7 +323,7 @@ def shown_depth(scan: Scan, own_tree: cKDTree, detections: list, config: Detecti
 
 
 def changed_scan_points(scan: Scan, other_tree: cKDTree, depth: np.ndarray,
-                        tolerance: float, config: DetectionConfig) -> np.ndarray:
+                        tolerance: float, config: DetectionConfig, gap: np.ndarray | None = None) -> np.ndarray:
     """(N,) bool: the scan's points that step 1 finds changed.
 
     ``depth`` (N,): :func:`shown_depth` of this side. A point a changed pixel shows is changed
@@ -262,15 +331,16 @@ def changed_scan_points(scan: Scan, other_tree: cKDTree, depth: np.ndarray,
     (the smallest depth of the views that flag it). Points within ``assign_radius`` (default 1.5
     spacings) of a changed point that are themselves that far from the other scan are changed
     too (a point no view shows directly). Clusters of fewer than ``min_cluster_points`` kept
-    points are dropped first (:func:`drop_specks`).
+    points are dropped first (:func:`drop_specks`). ``gap``: this side's :func:`scan_gaps` when
+    already measured.
     """
     n = len(scan.points)
     shown = np.flatnonzero(np.isfinite(depth))
     allowed = np.full(n, np.inf)
     allowed[shown] = tolerance + config.tolerance_per_range2 * depth[shown] ** 2
-    gap, _ = other_tree.query(scan.points[shown], workers=-1)
+    d = _gaps_of(shown, scan.points, other_tree, gap, allowed[shown])
     changed = np.zeros(n, dtype=bool)
-    changed[shown[gap > allowed[shown]]] = True
+    changed[shown[d > allowed[shown]]] = True
     changed = drop_specks(scan.points, changed, config.min_cluster_points)
     if not changed.any():
         return changed
@@ -279,8 +349,9 @@ def changed_scan_points(scan: Scan, other_tree: cKDTree, depth: np.ndarray,
     d, k = cKDTree(scan.points[seeds]).query(scan.points, distance_upper_bound=radius, workers=-1)
     near = np.flatnonzero(np.isfinite(d) & ~changed)
     if len(near):
-        gap, _ = other_tree.query(scan.points[near], workers=-1)
-        changed[near[gap > allowed[seeds[k[near]]]]] = True
+        limit = allowed[seeds[k[near]]]
+        d = _gaps_of(near, scan.points, other_tree, gap, limit)
+        changed[near[d > limit]] = True
     return changed
 
 

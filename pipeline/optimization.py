@@ -40,6 +40,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .config import OptimizationConfig
+from .detection import GAP_CAP
 from .errors import InputError
 from .io import transform_points
 
@@ -49,7 +50,9 @@ class SideGraph:
     """One scan's supervoxel graph with its step-1 evidence.
 
     points (N, 3); labels (N,) supervoxel id per point (0..M-1); edges (E, 2);
-    changed (N,) bool initially changed points; other_tree: cKDTree of the other scan's points.
+    changed (N,) bool initially changed points; other_tree: cKDTree of the other scan's points;
+    gap (N,) or None: each point's distance (m) to the other scan where step 1 measured it
+    (:func:`pipeline.detection.scan_gaps`: ``inf`` from ``GAP_CAP`` on), read instead of queried.
     """
 
     points: np.ndarray
@@ -57,6 +60,7 @@ class SideGraph:
     edges: np.ndarray
     changed: np.ndarray
     other_tree: cKDTree
+    gap: np.ndarray | None = None
 
     @property
     def count(self) -> int:
@@ -78,13 +82,22 @@ class Labelling:
     by_transform: np.ndarray
 
 
-def carried_share(side: SideGraph, matrix: np.ndarray, tau: float) -> np.ndarray:
-    """(M,) share of each supervoxel's points that ``matrix`` carries within tau of the other scan."""
-    moved = transform_points(matrix, side.points) if matrix is not None else side.points
-    d, _ = side.other_tree.query(moved, distance_upper_bound=tau, workers=-1)
-    hit = np.isfinite(d).astype(np.float64)
+def carried_share(side: SideGraph, matrix: np.ndarray, tau: float, where: np.ndarray | None = None) -> np.ndarray:
+    """(M,) share of each supervoxel's points that ``matrix`` carries within tau of the other scan.
+    With ``where`` (M,) bool only those supervoxels' shares are computed (the others are 0)."""
+    points, labels, gap = side.points, side.labels, side.gap
+    if where is not None:
+        keep = where[labels]
+        points, labels = points[keep], labels[keep]
+        gap = gap[keep] if gap is not None else None
+    if matrix is None and gap is not None and tau <= GAP_CAP:
+        hit = (gap < tau).astype(np.float64)   # what a query bounded by tau finds (strictly within)
+    else:
+        moved = transform_points(matrix, points) if matrix is not None else points
+        d, _ = side.other_tree.query(moved, distance_upper_bound=tau, workers=-1)
+        hit = np.isfinite(d).astype(np.float64)
     m = side.count
-    return np.bincount(side.labels, weights=hit, minlength=m) / np.maximum(np.bincount(side.labels, minlength=m), 1)
+    return np.bincount(labels, weights=hit, minlength=m) / np.maximum(np.bincount(labels, minlength=m), 1)
 
 
 def seed_supervoxels(side: SideGraph, min_share: float) -> np.ndarray:
@@ -123,13 +136,16 @@ def label_side(side: SideGraph, transforms: list[np.ndarray], config: Optimizati
     seeds = seed_supervoxels(side, config.min_changed_share)
     p = np.where(seeds, config.p_changed_detected, config.p_changed_other)
     s_id = carried_share(side, None, config.consistency_tolerance)
+    # only a supervoxel the other scan does not already hold in place can be consistent with a
+    # motion: its share under each transform is all that is measured
+    open_ = s_id < config.consistency_share
     k, m = len(transforms), side.count
     consistent = np.zeros((k, m), dtype=bool)
     by_t = np.zeros((k, m), dtype=bool)
     for i, t in enumerate(transforms):
         mat = np.linalg.inv(t) if inverse else t
-        s_t = carried_share(side, mat, config.consistency_tolerance)
-        consistent[i] = (s_t >= config.consistency_share) & (s_id < config.consistency_share)
+        s_t = carried_share(side, mat, config.consistency_tolerance, where=open_)
+        consistent[i] = (s_t >= config.consistency_share) & open_
         if config.method == "graphcut":
             e = side.edges
             e = e[consistent[i, e[:, 0]] & consistent[i, e[:, 1]]] if len(e) else e

@@ -26,7 +26,7 @@ from scipy.spatial import cKDTree
 from .alignment import (Alignment, UpEstimate, align_scans, reference_cloud, rotation_onto, unit_spacing,
                         up_from_poses)
 from .config import PipelineConfig
-from .detection import detect_initial_changes, reference_coverage, render_scan
+from .detection import detect_initial_changes, reference_coverage, render_scan, scan_gaps
 from .errors import InputError
 from .features import get_descriptor
 from .io import frame_views, load_scan, load_transform, thin_points, transform_points
@@ -311,6 +311,14 @@ class _Run:
                            cKDTree(self.res.points))
         return self._trees
 
+    def gaps(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each scan's points' distances to the other scan (:func:`~pipeline.detection.scan_gaps`),
+        measured once and read by steps 1 and 3."""
+        if "gaps" not in self._cache:
+            tree_ref, tree_res = self.trees()
+            self._cache["gaps"] = (scan_gaps(self.ref.points, tree_res), scan_gaps(self.res.points, tree_ref))
+        return self._cache["gaps"]
+
     def geometry(self) -> tuple[ScanGeometry, ScanGeometry]:
         """Step 4's :class:`~pipeline.objects.ScanGeometry` of both scans (the reference's once per scene)."""
         if "geometry" not in self._cache:
@@ -340,7 +348,8 @@ class _Run:
                 "coverage", lambda: reference_coverage(self.ref, renders[0].depths, self.cameras), framed=True,
                 when=self.pose_source == "generated")
             initial = detect_initial_changes(self.ref, self.res, self.cameras, self.cfg.detection,
-                                             self.prog.report, renders=renders, coverage=coverage, trees=self.trees())
+                                             self.prog.report, renders=renders, coverage=coverage, trees=self.trees(),
+                                             gaps=self.gaps())
             if initial.valid_pixels == 0:
                 raise InputError("poses: no view sees both scans (the scans do not overlap in any view)",
                                  "poses_see_nothing")
@@ -440,8 +449,9 @@ class _Run:
             (sv_ref, sv_res), initial = self.supervoxels(), self.initial()
             ref, res = self.ref, self.res
             tree_ref, tree_res = self.trees()
-            g_ref = SideGraph(ref.points, sv_ref.labels, sv_ref.edges, initial.reference_changed, tree_res)
-            g_res = SideGraph(res.points, sv_res.labels, sv_res.edges, initial.rescan_changed, tree_ref)
+            gap_ref, gap_res = self.gaps()
+            g_ref = SideGraph(ref.points, sv_ref.labels, sv_ref.edges, initial.reference_changed, tree_res, gap_ref)
+            g_res = SideGraph(res.points, sv_res.labels, sv_res.edges, initial.rescan_changed, tree_ref, gap_res)
             lab_ref, lab_res = optimize(g_ref, g_res, [t.matrix for t in transforms], self.cfg.optimization)
             return lab_ref.changed[sv_ref.labels], lab_res.changed[sv_res.labels]
         return self._once(key, run, needs=[self.supervoxels, self.initial])
