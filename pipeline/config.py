@@ -430,6 +430,25 @@ class ObjectsConfig(_Strict):
         "percentile) by their motion, extra points 3.5 cm / 7.0 cm; at 2 cm and 0.7 the trim drops 1.1 % of "
         "the true points and 70 % of the extra ones. 0 turns it off. Ours.")
     trim_moved_ratio: float = Field(0.7, gt=0, le=1, description="See trim_moved.")
+    held_distance: float = Field(
+        0.02, ge=0, description="A moved object's point that the other scan holds within this distance (m) at "
+        "its own place, by a point that is not the object's own other side, leaves it (the last trim, after "
+        "growth): something that stayed is there, the neighbour the object touches (a table over a chair, "
+        "the cabinet beside it), whose edge step 3's supervoxels and the growth took along. The object's own "
+        "other side does not count: a chair turned in place still stands where it stood. Real suite: "
+        "precision 0.983 -> 0.988, mean IoU 0.912 -> 0.914; at 3 cm 0.991 and 0.909. 0 = off. Ours.")
+    held_max_share: float = Field(
+        0.25, gt=0, le=1, description="With held_distance: when more than this share of an object side would "
+        "leave, nothing leaves that side. What holds that much of it is the object's own body where it did "
+        "not change (a small move: its old and new places overlap, and what overlaps is unchanged, so not "
+        "part of the object's other side), not a neighbour's edge (real suite: at most 0.16 of a side; "
+        "synthetic small-moves-201: 0.60, mean IoU 0.61 -> 0.58 without this cap). Ours.")
+    isolated_distance: float = Field(
+        0.1, ge=0, description="The last trim of every object: a point with no other point of the same object "
+        "side within this distance (m) leaves it. Real objects are surfaces sampled every 2-4 cm; a point 10 cm "
+        "or more from all the rest is a speck step 3 took along (a neighbour's edge, a point of the wall "
+        "behind), and each costs a whole voxel of precision. Real suite (with held_distance): precision "
+        "0.988 -> 0.991, mean IoU 0.914 -> 0.915. 0 = off. Ours.")
     side_min_share: float = Field(
         0.15, ge=0, le=1, description="A side with less than this share of the object's points counts as absent.")
 

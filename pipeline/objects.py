@@ -466,7 +466,9 @@ def final_objects(found: list, ref_points: np.ndarray, ref_colors: np.ndarray | 
     rescan indices] each), trimmed and filtered: the floor leaves every object (``drop_support``;
     ``support`` (N,), (M,) bool per scan), a removed / added one keeps what the other scan does not
     hold (``trim_one_sided``), a moved one loses the points that no motion explains better
-    (``trim_moved``, :func:`static_better`). An object left with fewer than ``min_points`` points
+    (``trim_moved``, :func:`static_better`) and those that something else of the other scan holds at
+    their own place (``held_distance``, :func:`held_by_others`); every one loses its specks, points
+    with no other of its points near (``isolated_distance``, :func:`isolated`). An object left with fewer than ``min_points`` points
     is dropped, and so is a moved one left with fewer than ``min_points`` on either side: both
     scans must still hold what moved. tree_ref / tree_res: the scans' cKDTrees."""
     objects = []
@@ -483,6 +485,17 @@ def final_objects(found: list, ref_points: np.ndarray, ref_colors: np.ndarray | 
         if config.trim_moved > 0 and change == "moved":
             ia = ia[~static_better(ref_points[ia], matrix, tree_res, config)]
             ib = ib[~static_better(res_points[ib], np.linalg.inv(matrix), tree_ref, config)]
+        if config.held_distance > 0 and change == "moved" and len(ia) and len(ib):
+            # what something that stayed holds at its own place is that thing's, not the object's
+            held_a = held_by_others(ref_points[ia], ib, tree_res, len(res_points), config.held_distance)
+            held_b = held_by_others(res_points[ib], ia, tree_ref, len(ref_points), config.held_distance)
+            if held_a.mean() <= config.held_max_share:
+                ia = ia[~held_a]
+            if held_b.mean() <= config.held_max_share:
+                ib = ib[~held_b]
+        if config.isolated_distance > 0:   # specks: no other point of the object near
+            ia = ia[~isolated(ref_points[ia], config.isolated_distance)]
+            ib = ib[~isolated(res_points[ib], config.isolated_distance)]
         if len(ia) + len(ib) < config.min_points:
             continue
         if change == "moved" and min(len(ia), len(ib)) < config.min_points:
@@ -503,6 +516,31 @@ def static_better(points: np.ndarray, m: np.ndarray, other_tree: cKDTree, config
     d_motion = other_tree.query(transform_points(m, points))[0]
     d_static = other_tree.query(points)[0]
     return (d_motion > config.trim_moved) & (d_static < config.trim_moved_ratio * d_motion)
+
+
+def isolated(points: np.ndarray, distance: float) -> np.ndarray:
+    """(N,) bool: the points (N, 3) m with no other of them within ``distance`` (m)."""
+    if len(points) < 2:
+        return np.zeros(len(points), dtype=bool)
+    return ~np.isfinite(cKDTree(points).query(points, k=2, distance_upper_bound=distance)[0][:, 1])
+
+
+HELD_NEIGHBOURS = 8   # nearest points of the other scan looked at per point by held_by_others
+
+
+def held_by_others(points: np.ndarray, own: np.ndarray, other_tree: cKDTree, n_other: int,
+                   distance: float) -> np.ndarray:
+    """(N,) bool: the points (N, 3) m of one side of a moved object that the other scan holds at
+    their own place: one of their ``HELD_NEIGHBOURS`` nearest points of the other scan
+    (``other_tree``, ``n_other`` points) lies within ``distance`` (m) and is not one of ``own``
+    (indices into the other scan: the object's own other side, which may stand where it stood,
+    turned in place)."""
+    if not len(points):
+        return np.zeros(0, dtype=bool)
+    d, j = other_tree.query(points, k=HELD_NEIGHBOURS, distance_upper_bound=distance, workers=-1)
+    is_own = np.zeros(n_other + 1, dtype=bool)   # j == n_other: no neighbour within the distance
+    is_own[own] = True
+    return (np.isfinite(d) & ~is_own[j]).any(axis=1)
 
 
 def observed_share(points: np.ndarray, tree: cKDTree, other_tree: cKDTree, index: np.ndarray,
@@ -533,6 +571,7 @@ SUPPORT_BAND = 0.05    # m: points this close above the local support height are
 
 SUPPORT_WINDOW = 5     # cells: a cell's floor is at most SUPPORT_RISE above the lowest cell this near
 SUPPORT_RISE = 0.1     # m
+SUPPORT_STEP = 0.05    # m: ...unless it continues a floor cell beside it within this height (a warped floor)
 
 
 def floor_height(points: np.ndarray) -> np.ndarray:
@@ -540,9 +579,12 @@ def floor_height(points: np.ndarray) -> np.ndarray:
 
     Per ``SUPPORT_CELL`` xy cell, the cell's 3rd-percentile height; where that lies more than
     ``SUPPORT_RISE`` above the lowest cell within ``SUPPORT_WINDOW`` cells (a cell covered by a
-    sofa seat or a bed, whose floor is never seen), the floor there is that lowest height. Real
-    floors vary by a few centimetres over a room (some by 30 cm); a single lowest point does not
-    model them.
+    sofa seat or a bed, whose floor is never seen), the floor there is that lowest height, unless
+    the cell continues the floor: its height within ``SUPPORT_STEP`` of a floor cell beside it
+    (8-neighbours, grown from the cells within the rise; :func:`_floor_continued`). Real floors vary
+    by a few centimetres over a room (some by 30 cm); a single lowest point does not model them,
+    and a reconstruction's warped floor rises by 10-15 cm over a metre or two (scene0001_01),
+    gradually, where a seat or a bed stands up from the floor at once.
     """
     from scipy.ndimage import minimum_filter
     cell = np.floor(points[:, :2] / SUPPORT_CELL).astype(np.int64)
@@ -555,8 +597,31 @@ def floor_height(points: np.ndarray) -> np.ndarray:
     grid[uniq] = points[order[starts + (0.03 * (counts - 1)).astype(np.int64)], 2]
     grid = grid.reshape(shape)
     lowest = minimum_filter(grid, size=SUPPORT_WINDOW, mode="constant", cval=np.inf)
-    floor = np.where(grid > lowest + SUPPORT_RISE, lowest, grid).ravel()
+    seen = _floor_continued(grid, grid <= lowest + SUPPORT_RISE, SUPPORT_STEP)
+    floor = np.where(seen, grid, lowest).ravel()
     return floor[flat]
+
+
+def _floor_continued(grid: np.ndarray, floor: np.ndarray, step: float) -> np.ndarray:
+    """(H, W) bool: the ``floor`` cells of the (H, W) height ``grid`` (m, ``inf`` where a cell is
+    empty), grown into every cell whose height lies within ``step`` (m) of a floor cell beside it
+    (8-neighbours), until none is added."""
+    floor = floor & np.isfinite(grid)
+    h, w = grid.shape
+    heights = np.pad(grid, 1, constant_values=np.inf)
+    while True:
+        beside = np.pad(floor, 1, constant_values=False)
+        grow = np.zeros_like(floor)
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                if dx or dy:
+                    nb = (slice(1 + dx, 1 + dx + h), slice(1 + dy, 1 + dy + w))
+                    with np.errstate(invalid="ignore"):   # inf - inf beside empty cells
+                        grow |= beside[nb] & (np.abs(grid - heights[nb]) <= step)
+        grow &= ~floor & np.isfinite(grid)
+        if not grow.any():
+            return floor
+        floor |= grow
 
 
 def support_mask(points: np.ndarray, floor_z: np.ndarray | None = None) -> np.ndarray:

@@ -61,7 +61,7 @@ import struct
 import tempfile
 from pathlib import Path
 
-FORMAT_VERSION = 3
+FORMAT_VERSION = 4
 MAGIC = b"OCMREF2\n"
 _ALIGN = 64
 DEPENDS = {

@@ -302,6 +302,48 @@ def test_step4_a_removed_real_table_passes_every_check(crop):
     assert on_table > 0.9
 
 
+def test_step4_specks_step3_took_along_leave_a_removed_real_table(crop):
+    # a real table removed; step 3 took along a few scattered points of what stands beside it
+    # (11-20 cm from the table, 15 cm or more from each other). Where the rescan has holes nothing
+    # holds them and the one-sided trim keeps them (here it is off for that: the rescan is whole):
+    # each is a voxel of its own that the table never held (real suite, removed-3rscan-2-7027: 7
+    # such points, precision 0.91 -> 0.96). With isolated_distance they leave; the table's own
+    # points, a surface sampled every few cm, all stay
+    pts, col, ins, nyu = crop
+    gone = ins == np.bincount(ins[nyu == TABLE]).argmax()
+    d_table = cKDTree(pts[gone]).query(pts)[0]
+    around = np.flatnonzero((d_table > 0.11) & (d_table < 0.2) & (nyu != 2) & (pts[:, 2] > 0.2))
+    specks = []
+    for i in np.random.default_rng(0).permutation(around):
+        if all(np.linalg.norm(pts[i] - pts[j]) > 0.15 for j in specks):
+            specks.append(i)
+        if len(specks) == 6:
+            break
+    res, res_col = _rescan(*_without(pts, col, nyu, gone))
+    det = detect_initial_changes(_scan(pts, col), _scan(res, res_col), _views(pts), DetectionConfig())
+    changed = det.reference_changed.copy()
+    changed[specks] = True
+
+    def removed(**config):
+        objs = extract_objects(pts, col, changed, res, res_col, det.rescan_changed, [],
+                               ObjectsConfig(trim_one_sided=False, **config))
+        found = [o for o in objs if o.change == "removed"]
+        assert len(found) == 1
+        return found[0].reference.index
+    without, with_ = removed(isolated_distance=0.0), removed()
+    assert np.isin(specks, without).sum() >= 2        # without the trim specks stay in the object
+    assert not np.isin(specks, with_).any()
+    assert np.isin(np.setdiff1d(without, specks), with_).mean() > 0.99   # the table's own points stay
+    assert gone[with_].mean() > 0.95
+
+
+def test_isolated_points_have_no_other_point_near():
+    from pipeline.objects import isolated
+    pts = np.array([[0.0, 0, 0], [0.03, 0, 0], [0.06, 0, 0], [0.5, 0, 0], [1.0, 0, 0], [1.05, 0, 0]])
+    assert isolated(pts, 0.1).tolist() == [False, False, False, True, False, False]
+    assert isolated(pts[:1], 0.1).tolist() == [False]     # a single point is the whole object
+
+
 def test_step4_a_gap_in_the_real_floor_is_no_removed_object(crop):
     # the rescan misses a 0.9 m square of floor; flat patches are let through here
     # (min_thickness 0) so that only the support check can drop it
@@ -323,6 +365,51 @@ def test_support_mask_is_the_real_floor(crop):
     assert sup[nyu == 2].mean() > 0.9
     furniture = ~np.isin(nyu, (0, 1, 2, 22))
     assert sup[furniture].mean() < 0.15
+
+
+def test_support_follows_a_warped_real_floor(monkeypatch):
+    # scene0001_01's reconstructed floor is warped: levelled by its plane fit, the floor beside its
+    # sofa lies 10-15 cm above the lowest floor within 1.25 m, so the cells there looked covered by
+    # furniture, took the lowest height, and the floor there was no support (real suite,
+    # mixed-scene0001_01-7050: the floor revealed where the sofa stood, 177 points, joined the moved
+    # sofa; precision 0.96 -> 0.99). The floor rises gradually, from cell to cell; a seat stands up
+    # from it at once: the cells that continue a floor cell within SUPPORT_STEP are floor
+    import pipeline.objects as ob
+    from pipeline.alignment import rotation_onto
+    if not (DATA / "scannet_votenet_instances" / "scene0001_01_vert.npy").is_file():
+        pytest.skip(f"needs {DATA / 'scannet_votenet_instances'} (shared data is not part of the repository)")
+    room = load_scannet(DATA, "scene0001_01")
+    f = room.nyu == 2
+    c = np.linalg.lstsq(np.c_[room.points[f, :2], np.ones(f.sum())], room.points[f, 2], rcond=None)[0]
+    turn = rotation_onto(np.array([-c[0], -c[1], 1.0]) / np.linalg.norm([-c[0], -c[1], 1.0]), np.array([0, 0, 1.0]))
+    pts = room.points @ turn.T
+    centre = (np.array([-2.04, 2.64, 0.03]) @ turn.T)[:2]
+    crop = np.all(np.abs(pts[:, :2] - centre) <= 1.5, axis=1)
+    pts, floor = pts[crop], f[crop]
+
+    def within_band():
+        sup = ob.support_mask(pts)
+        return sup[floor].mean(), sup[~floor].mean()
+    floor_with, other_with = within_band()
+    monkeypatch.setattr(ob, "SUPPORT_STEP", 0.0)
+    floor_without, other_without = within_band()
+    assert floor_without < 0.96 and floor_with > 0.98      # the warped floor is support now
+    assert other_with < other_without + 0.005              # what stands on it is not
+
+
+def test_floor_continues_from_cell_to_cell_but_not_up_a_seat():
+    # the continuation climbs a sloping floor (4 cm from cell to cell), never a seat beside it
+    import pipeline.objects as ob
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(0, 4, (30000, 2))
+    z = 0.08 * xy[:, 0]                               # a floor rising 32 cm over 4 m, 4 cm per cell
+    seat = (xy[:, 0] > 1.0) & (xy[:, 0] < 2.0) & (xy[:, 1] > 1.0) & (xy[:, 1] < 2.0)
+    z = np.where(seat, 0.45, z)                       # a 1 m seat: its floor is never seen
+    pts = np.c_[xy, z]
+    far = xy[:, 0] > 3.5
+    fz = ob.floor_height(pts)
+    assert np.abs(fz[far] - z[far]).max() < 0.04
+    assert (fz[seat] < 0.2).all()                     # the seat is no floor
 
 
 def test_a_y_up_capture_gives_the_z_up_result(crop):
@@ -474,10 +561,10 @@ def test_step4_a_turned_real_table_leaves_its_neighbours(crop):
         others = int((ins[o.reference.index] != inst).sum() + (res_ins[o.rescan.index] != inst).sum())
         own = int((ins[o.reference.index] == inst).sum() + (res_ins[o.rescan.index] == inst).sum())
         return others, own
-    # trim_moved alone (grow_link, which also keeps growth off the neighbours, is off in both:
-    # with it 95 such points without the trim, 20 with it)
-    others_without, own_without = moved(trim_moved=0.0, grow_link=0.0)
-    others, own = moved(grow_link=0.0)
+    # trim_moved alone (grow_link and held_distance, which also keep the neighbours out, are off in
+    # both: with grow_link 95 such points without the trim, 20 with it)
+    others_without, own_without = moved(trim_moved=0.0, grow_link=0.0, held_distance=0.0)
+    others, own = moved(grow_link=0.0, held_distance=0.0)
     assert others_without > 100
     assert others < 0.4 * others_without
     assert own >= 0.9 * own_without          # the table itself stays
@@ -607,11 +694,47 @@ def test_step4_growth_of_a_chair_turned_under_a_table_keeps_to_the_chair():
         ri, si = o.reference.index, o.rescan.index
         return (int((ins[ri] == table).sum() + (res_ins[si] == table).sum()),
                 int((ins[ri] == 7).sum() + (res_ins[si] == 7).sum()))
-    table_without, own_without = moved(grow_link=0.0)
-    table_with, own = moved()
+    # grow_link alone (held_distance, the last trim, also takes table points out: off in both)
+    table_without, own_without = moved(grow_link=0.0, held_distance=0.0)
+    table_with, own = moved(held_distance=0.0)
     assert table_without > 40                  # without the check: the table top grows into the chair
     assert table_with < 0.2 * table_without
     assert own >= 0.9 * own_without            # the chair itself stays
+
+
+def test_step4_what_a_neighbour_holds_in_place_leaves_a_chair_turned_under_a_table():
+    # a real chair (scene0006_02) turned 45 deg in place beside a real cabinet, under a real table:
+    # the edges of what it touches come along with it (step 3's supervoxels straddle the contact,
+    # growth takes what lies in the chair's hull), points that the motion also carries near some
+    # surface. The other scan holds them at their own place with the neighbour itself, and the
+    # object's last trim drops what something other than its own other side holds within
+    # held_distance; the chair's own turned points stand where it stood and stay (real suite,
+    # turned-scene0006_02: precision 0.85 -> 0.92; touching-scene0002_01 0.87 -> 0.93)
+    pts, col, ins, nyu = _room("scene0006_02", (-1.1, 0.2), 1.5)
+    chair = ins == 7
+    res, res_col, res_ins = _turned_capture(pts, col, ins, chair, 45.0)
+
+    def moved(held):
+        o = _moved_one(pts, col, res, res_col, held_distance=held)
+        ri, si = o.reference.index, o.rescan.index
+        return (int((ins[ri] != 7).sum() + (res_ins[si] != 7).sum()),
+                int((ins[ri] == 7).sum() + (res_ins[si] == 7).sum()))
+    other_without, own_without = moved(0.0)
+    other_with, own_with = moved(0.02)
+    assert other_without > 40                     # without the trim: the neighbours' edges come along
+    assert other_with < 0.6 * other_without
+    assert own_with >= 0.95 * own_without          # the chair itself stays
+
+
+def test_held_by_others_ignores_the_objects_own_other_side():
+    from pipeline.objects import held_by_others
+    other = np.array([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0], [2.015, 0, 0]])
+    pts = np.array([[0.01, 0, 0], [1.01, 0, 0], [2.0, 0, 0.01], [5.0, 0, 0]])
+    own = np.array([1, 2])   # the object's other side: points 1 and 2 of the other scan
+    held = held_by_others(pts, own, cKDTree(other), len(other), 0.02)
+    # held by point 0 (not the object's); only its own point 1 near; point 3 (not its own) within
+    # 2 cm though its own point 2 is nearer; nothing near
+    assert held.tolist() == [True, False, True, False]
 
 
 def test_step4_a_few_stray_points_do_not_keep_a_move_from_pairing(crop):
