@@ -437,6 +437,13 @@ class ObjectsConfig(_Strict):
         "the cabinet beside it), whose edge step 3's supervoxels and the growth took along. The object's own "
         "other side does not count: a chair turned in place still stands where it stood. Real suite: "
         "precision 0.983 -> 0.988, mean IoU 0.912 -> 0.914; at 3 cm 0.991 and 0.909. 0 = off. Ours.")
+    held_far_distance: float = Field(
+        0.04, ge=0, description="With held_distance: a moved object's point that the other scan holds at its "
+        "own place, by something that is not the object, farther than held_distance but within this (m), "
+        "leaves it too when the object's motion carries it no nearer to the other scan: the neighbour explains "
+        "it as well as the move does, and the neighbour stayed (the chair's own edge beside the table is carried "
+        "onto the chair's turned surface, nearer). Real suite: mean IoU 0.9151 -> 0.9165, precision 0.9923 -> "
+        "0.9943 (turned-scene0006_02 0.89 -> 0.93). 0 = off. Ours.")
     held_max_share: float = Field(
         0.25, gt=0, le=1, description="With held_distance: when more than this share of an object side would "
         "leave, nothing leaves that side. What holds that much of it is the object's own body where it did "

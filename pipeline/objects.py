@@ -487,8 +487,8 @@ def final_objects(found: list, ref_points: np.ndarray, ref_colors: np.ndarray | 
             ib = ib[~static_better(res_points[ib], np.linalg.inv(matrix), tree_ref, config)]
         if config.held_distance > 0 and change == "moved" and len(ia) and len(ib):
             # what something that stayed holds at its own place is that thing's, not the object's
-            held_a = held_by_others(ref_points[ia], ib, tree_res, len(res_points), config.held_distance)
-            held_b = held_by_others(res_points[ib], ia, tree_ref, len(ref_points), config.held_distance)
+            held_a = held_by_others(ref_points[ia], ib, tree_res, len(res_points), matrix, config)
+            held_b = held_by_others(res_points[ib], ia, tree_ref, len(ref_points), np.linalg.inv(matrix), config)
             if held_a.mean() <= config.held_max_share:
                 ia = ia[~held_a]
             if held_b.mean() <= config.held_max_share:
@@ -528,19 +528,28 @@ def isolated(points: np.ndarray, distance: float) -> np.ndarray:
 HELD_NEIGHBOURS = 8   # nearest points of the other scan looked at per point by held_by_others
 
 
-def held_by_others(points: np.ndarray, own: np.ndarray, other_tree: cKDTree, n_other: int,
-                   distance: float) -> np.ndarray:
+def held_by_others(points: np.ndarray, own: np.ndarray, other_tree: cKDTree, n_other: int, m: np.ndarray,
+                   config: ObjectsConfig) -> np.ndarray:
     """(N,) bool: the points (N, 3) m of one side of a moved object that the other scan holds at
-    their own place: one of their ``HELD_NEIGHBOURS`` nearest points of the other scan
-    (``other_tree``, ``n_other`` points) lies within ``distance`` (m) and is not one of ``own``
-    (indices into the other scan: the object's own other side, which may stand where it stood,
-    turned in place)."""
+    their own place with something that is not the object: the nearest of their
+    ``HELD_NEIGHBOURS`` nearest points of the other scan (``other_tree``, ``n_other`` points) that
+    is not one of ``own`` (indices into the other scan: the object's own other side, which may
+    stand where it stood, turned in place) lies within ``held_distance``, or within
+    ``held_far_distance`` and no farther than the object's motion ``m`` (4x4, this side -> the
+    other) carries the point from the other scan."""
     if not len(points):
         return np.zeros(0, dtype=bool)
-    d, j = other_tree.query(points, k=HELD_NEIGHBOURS, distance_upper_bound=distance, workers=-1)
-    is_own = np.zeros(n_other + 1, dtype=bool)   # j == n_other: no neighbour within the distance
+    reach = max(config.held_distance, config.held_far_distance)
+    d, j = other_tree.query(points, k=HELD_NEIGHBOURS, distance_upper_bound=reach, workers=-1)
+    is_own = np.zeros(n_other + 1, dtype=bool)   # j == n_other: no neighbour within reach
     is_own[own] = True
-    return (np.isfinite(d) & ~is_own[j]).any(axis=1)
+    d = np.where(np.isfinite(d) & ~is_own[j], d, np.inf).min(axis=1)
+    held = d < config.held_distance
+    far = np.flatnonzero(~held & np.isfinite(d))
+    if len(far):
+        carried = other_tree.query(transform_points(m, points[far]), workers=-1)[0]
+        held[far[d[far] <= carried]] = True
+    return held
 
 
 def observed_share(points: np.ndarray, tree: cKDTree, other_tree: cKDTree, index: np.ndarray,

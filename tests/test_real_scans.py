@@ -708,21 +708,24 @@ def test_step4_what_a_neighbour_holds_in_place_leaves_a_chair_turned_under_a_tab
     # growth takes what lies in the chair's hull), points that the motion also carries near some
     # surface. The other scan holds them at their own place with the neighbour itself, and the
     # object's last trim drops what something other than its own other side holds within
-    # held_distance; the chair's own turned points stand where it stood and stay (real suite,
-    # turned-scene0006_02: precision 0.85 -> 0.92; touching-scene0002_01 0.87 -> 0.93)
+    # held_distance (farther, up to held_far_distance, where the motion carries it no nearer); the
+    # chair's own turned points stand where it stood and stay (real suite, turned-scene0006_02:
+    # precision 0.85 -> 0.92 -> 0.98; touching-scene0002_01 0.87 -> 0.93 -> 0.97)
     pts, col, ins, nyu = _room("scene0006_02", (-1.1, 0.2), 1.5)
     chair = ins == 7
     res, res_col, res_ins = _turned_capture(pts, col, ins, chair, 45.0)
 
-    def moved(held):
-        o = _moved_one(pts, col, res, res_col, held_distance=held)
+    def moved(**config):
+        o = _moved_one(pts, col, res, res_col, **config)
         ri, si = o.reference.index, o.rescan.index
         return (int((ins[ri] != 7).sum() + (res_ins[si] != 7).sum()),
                 int((ins[ri] == 7).sum() + (res_ins[si] == 7).sum()))
-    other_without, own_without = moved(0.0)
-    other_with, own_with = moved(0.02)
+    other_without, own_without = moved(held_distance=0.0)
+    other_near, own_near = moved(held_far_distance=0.0)
+    other_with, own_with = moved()
     assert other_without > 40                     # without the trim: the neighbours' edges come along
-    assert other_with < 0.6 * other_without
+    assert other_near < 0.6 * other_without       # what they hold within 2 cm
+    assert other_with < 0.8 * other_near          # and within 4 cm, where the motion explains no better
     assert own_with >= 0.95 * own_without          # the chair itself stays
 
 
@@ -731,10 +734,25 @@ def test_held_by_others_ignores_the_objects_own_other_side():
     other = np.array([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0], [2.015, 0, 0]])
     pts = np.array([[0.01, 0, 0], [1.01, 0, 0], [2.0, 0, 0.01], [5.0, 0, 0]])
     own = np.array([1, 2])   # the object's other side: points 1 and 2 of the other scan
-    held = held_by_others(pts, own, cKDTree(other), len(other), 0.02)
+    near_only = ObjectsConfig(held_far_distance=0.0)
+    held = held_by_others(pts, own, cKDTree(other), len(other), np.eye(4), near_only)
     # held by point 0 (not the object's); only its own point 1 near; point 3 (not its own) within
     # 2 cm though its own point 2 is nearer; nothing near
     assert held.tolist() == [True, False, True, False]
+
+
+def test_held_farther_only_where_the_motion_explains_no_better():
+    from pipeline.objects import held_by_others
+    other = np.array([[0.0, 0, 0], [1.0, 0, 0]])      # a neighbour's point; the object's own (moved)
+    tree, own, pt = cKDTree(other), np.array([1]), np.array([[0.03, 0, 0]])   # 3 cm from the neighbour
+    onto_own = np.eye(4)
+    onto_own[:3, 3] = [0.97, 0, 0]                    # the motion carries it onto its own point
+    beside_own = np.eye(4)
+    beside_own[:3, 3] = [1.0, 0, 0]                   # ... to 3 cm from it: no nearer than the neighbour
+    config = ObjectsConfig()                          # held_distance 2 cm, held_far_distance 4 cm
+    assert not held_by_others(pt, own, tree, 2, onto_own, config)[0]
+    assert held_by_others(pt, own, tree, 2, beside_own, config)[0]
+    assert not held_by_others(pt, own, tree, 2, beside_own, ObjectsConfig(held_far_distance=0.0))[0]
 
 
 def test_step4_a_few_stray_points_do_not_keep_a_move_from_pairing(crop):
