@@ -808,9 +808,10 @@ def test_step4_what_the_other_scan_holds_in_place_leaves_a_moved_candidate(crop)
     pts, col = crop[0], crop[1]
     table, res_table, wall_a, wall_b, _, res, res_col, ca, cb = _slid_beside_the_wall(crop)
 
-    def seed(**config):   # the moved candidate as step 4 keeps it, before growth and the final trim
+    def seed(**config):   # the moved candidate as step 4 keeps it, before growth and the final trims
         objs = extract_objects(pts, col, ca, res, res_col, cb, [],
-                               ObjectsConfig(grow_moved=False, trim_moved=0.0, **config))
+                               ObjectsConfig(grow_moved=False, trim_moved=0.0, held_distance=0.0,
+                                             isolated_distance=0.0, **config))
         assert [o.change for o in objs] == ["moved"]
         o = objs[0]
         return (int(wall_a[o.reference.index].sum() + wall_b[o.rescan.index].sum()),
