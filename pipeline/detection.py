@@ -126,21 +126,19 @@ def pooled_differences(d_s: list[np.ndarray], d_r: list[np.ndarray], config: Det
     threshold can pass): their flat pixel indices (K,), |D_S - D_R| (K,) and whether the
     reference is the nearer side there (K,) bool.
     """
-    bins, upper = config.histogram_bins, config.max_difference
-    edges = np.linspace(0.0, upper, bins + 1)
-    counts = np.zeros(bins, dtype=np.int64)
-    candidates, n_valid = [], 0
+    counts, centres, candidates, n_valid = 0.0, None, [], 0
     for a, b in zip(d_s, d_r):
         with np.errstate(invalid="ignore"):
             d = (a - b).ravel()
         ad = np.abs(d)
         v = ad[ad < np.inf]   # nan (both missed) compares false
         n_valid += v.size
-        counts += np.histogram(np.minimum(v, upper), bins=edges)[0]
+        view_counts, centres = histogram(v, config.histogram_bins, config.max_difference)
+        counts = counts + view_counts
         c = np.flatnonzero(ad > config.min_difference)
         c = c[ad[c] < np.inf]
         candidates.append((c, ad[c], d[c] < 0))
-    threshold = histogram_threshold(counts, 0.5 * (edges[:-1] + edges[1:]), config) if n_valid else float("inf")
+    threshold = histogram_threshold(counts, centres, config) if n_valid else float("inf")
     return threshold, n_valid, candidates
 
 

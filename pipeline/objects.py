@@ -482,13 +482,14 @@ def final_objects(found: list, ref_points: np.ndarray, ref_colors: np.ndarray | 
                 ia = ia[~np.isfinite(tree_res.query(ref_points[ia], distance_upper_bound=config.absent_distance)[0])]
             else:
                 ib = ib[~np.isfinite(tree_ref.query(res_points[ib], distance_upper_bound=config.absent_distance)[0])]
+        inv = np.linalg.inv(matrix) if change == "moved" else None
         if config.trim_moved > 0 and change == "moved":
             ia = ia[~static_better(ref_points[ia], matrix, tree_res, config)]
-            ib = ib[~static_better(res_points[ib], np.linalg.inv(matrix), tree_ref, config)]
+            ib = ib[~static_better(res_points[ib], inv, tree_ref, config)]
         if config.held_distance > 0 and change == "moved" and len(ia) and len(ib):
             # what something that stayed holds at its own place is that thing's, not the object's
             held_a = held_by_others(ref_points[ia], ib, tree_res, len(res_points), matrix, config)
-            held_b = held_by_others(res_points[ib], ia, tree_ref, len(ref_points), np.linalg.inv(matrix), config)
+            held_b = held_by_others(res_points[ib], ia, tree_ref, len(ref_points), inv, config)
             if held_a.mean() <= config.held_max_share:
                 ia = ia[~held_a]
             if held_b.mean() <= config.held_max_share:
